@@ -7,7 +7,7 @@ tables), both byte-identical for the same design (no dates, no absolute
 paths, integers only). The arithmetic itself is the hand-written core
 ``firmware/core/oismc.c`` (docs/fixed-point.md section 7 says why).
 ``generate_all`` adds ``twmr.protocol.generate_c_sources()`` when that module
-exists.
+exists, and the ODrive CANSimple C (``twmr.odrive.generate_c_sources()``).
 """
 
 from __future__ import annotations
@@ -190,9 +190,12 @@ def protocol_sources() -> tuple[dict[str, bytes], str | None]:
 
 def generate_all(df: DesignFile) -> tuple[dict[str, bytes], list[str]]:
     """Every file of ``firmware/generated/`` and notes about skipped parts."""
+    from . import odrive
+
     files = generate(df)
     proto, note = protocol_sources()
     files.update(proto)
+    files.update(odrive.generate_c_sources())
     return dict(sorted(files.items())), [note] if note else []
 
 

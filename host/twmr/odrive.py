@@ -1,0 +1,266 @@
+"""ODrive CANSimple on the host: the DBC we wrote from ODrive's protocol documentation, fast codecs, its C.
+
+The contract is ``firmware/can/odrive.dbc``: the six CANSimple messages the
+firmware uses, at node 0. On the bus a frame of node ``n`` has the 11-bit ID
+``n << 5 | cmd_id`` (``frame_id``); the firmware takes the node IDs from the
+design file's ``[bus]`` table. Every signal is little endian; the position,
+velocity and torque travel as IEEE-754 binary32 (``twmr.f32q`` converts them
+to and from the controller's Q formats with exact integer code).
+
+CANSimple has no CRC and no alive counter: a corrupted payload that still
+passes CAN's own CRC-15 cannot be told from a good one (docs/faults.md).
+
+``tests/test_odrive.py`` checks this DBC, message by message and signal by
+signal, against the DBC that ODrive's own ``odrive-can`` package ships
+(``odrive_can/dbc/odrive-cansimple-0.6.10.dbc``), and the fast codecs here
+against cantools on both.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import re
+import struct
+from pathlib import Path
+from typing import NamedTuple
+
+import cantools
+from cantools.database.can import Database
+
+from .errors import ProtocolError
+
+#: The contract: firmware/can/odrive.dbc in the repository.
+DBC_PATH = Path(__file__).resolve().parents[2] / "firmware" / "can" / "odrive.dbc"
+
+#: CANSimple command IDs (the low 5 bits of the frame ID).
+HEARTBEAT = 0x01
+SET_AXIS_STATE = 0x07
+GET_ENCODER_ESTIMATES = 0x09
+SET_CONTROLLER_MODE = 0x0B
+SET_INPUT_TORQUE = 0x0E
+CLEAR_ERRORS = 0x18
+#: Node IDs are 6 bits (0..63); 0x3F is the broadcast address in firmware 0.6.
+NODE_ID_MAX = 0x3F
+CMD_ID_BITS = 5
+CMD_ID_MASK = (1 << CMD_ID_BITS) - 1
+
+#: (message name in the DBC, cmd ID, DLC, layout: (signal, start bit, length, kind)); kind: "u" unsigned, "f" float32.
+LAYOUTS: dict[str, tuple[int, int, tuple[tuple[str, int, int, str], ...]]] = {
+    "Heartbeat": (
+        HEARTBEAT,
+        8,
+        (
+            ("Axis_Error", 0, 32, "u"),
+            ("Axis_State", 32, 8, "u"),
+            ("Procedure_Result", 40, 8, "u"),
+            ("Trajectory_Done_Flag", 48, 1, "u"),
+        ),
+    ),
+    "Set_Axis_State": (SET_AXIS_STATE, 8, (("Axis_Requested_State", 0, 32, "u"),)),
+    "Get_Encoder_Estimates": (GET_ENCODER_ESTIMATES, 8, (("Pos_Estimate", 0, 32, "f"), ("Vel_Estimate", 32, 32, "f"))),
+    "Set_Controller_Mode": (SET_CONTROLLER_MODE, 8, (("Control_Mode", 0, 32, "u"), ("Input_Mode", 32, 32, "u"))),
+    "Set_Input_Torque": (SET_INPUT_TORQUE, 8, (("Input_Torque", 0, 32, "f"),)),
+    "Clear_Errors": (CLEAR_ERRORS, 1, (("Identify", 0, 8, "u"),)),
+}
+
+
+class AxisState(enum.IntEnum):
+    """ODrive ``AxisState`` values the firmware uses (Heartbeat.Axis_State, Set_Axis_State)."""
+
+    UNDEFINED = 0
+    IDLE = 1
+    CLOSED_LOOP_CONTROL = 8
+
+
+class ControlMode(enum.IntEnum):
+    """ODrive ``ControlMode``."""
+
+    VOLTAGE_CONTROL = 0
+    TORQUE_CONTROL = 1
+    VELOCITY_CONTROL = 2
+    POSITION_CONTROL = 3
+
+
+class InputMode(enum.IntEnum):
+    """ODrive ``InputMode`` (the ones that matter here)."""
+
+    INACTIVE = 0
+    PASSTHROUGH = 1
+
+
+class AxisError(enum.IntFlag):
+    """ODrive ``ODrive.Error`` bits (Heartbeat.Axis_Error) the simulated nodes raise."""
+
+    NONE = 0
+    MISSING_INPUT = 0x40
+    CURRENT_LIMIT_VIOLATION = 0x1000
+    WATCHDOG_TIMER_EXPIRED = 0x0100_0000
+
+
+class Heartbeat(NamedTuple):
+    """Heartbeat, decoded."""
+
+    axis_error: int
+    axis_state: int
+    procedure_result: int
+    trajectory_done: int
+
+
+class EncoderEstimates(NamedTuple):
+    """Get_Encoder_Estimates as the two float32 bit patterns (position in turns, velocity in turns/s)."""
+
+    pos_bits: int
+    vel_bits: int
+
+
+def frame_id(node_id: int, cmd_id: int) -> int:
+    """The 11-bit CAN ID ``node_id << 5 | cmd_id``."""
+    if not 0 <= node_id <= NODE_ID_MAX:
+        raise ProtocolError(f"ODrive node ID must be 0..{NODE_ID_MAX}, got {node_id!r}")
+    if not 0 <= cmd_id <= CMD_ID_MASK:
+        raise ProtocolError(f"CANSimple cmd ID must be 0..{CMD_ID_MASK}, got {cmd_id!r}")
+    return node_id << CMD_ID_BITS | cmd_id
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """``(node_id, cmd_id)`` of an 11-bit CANSimple ID."""
+    if not 0 <= arbitration_id <= 0x7FF:
+        raise ProtocolError(f"0x{arbitration_id:X} is not an 11-bit CAN ID")
+    return arbitration_id >> CMD_ID_BITS, arbitration_id & CMD_ID_MASK
+
+
+def f32_bits(value: float) -> int:
+    """The binary32 bit pattern of ``value`` rounded to nearest even (struct's conversion; overflow -> +-inf)."""
+    try:
+        return int.from_bytes(struct.pack("<f", value), "little")
+    except OverflowError:
+        return 0x7F800000 if value > 0 else 0xFF800000
+
+
+def bits_f32(bits: int) -> float:
+    """The value of a binary32 bit pattern (as a Python float: exact)."""
+    return float(struct.unpack("<f", (bits & 0xFFFFFFFF).to_bytes(4, "little"))[0])
+
+
+_S_HEARTBEAT = struct.Struct("<IBBB")
+_S_TWO_U32 = struct.Struct("<II")
+
+
+def _u32(name: str, v: int) -> int:
+    if not 0 <= v <= 0xFFFFFFFF:
+        raise ProtocolError(f"{name} = {v!r} is not a uint32")
+    return v
+
+
+def encode_heartbeat(axis_error: int, axis_state: int, procedure_result: int = 0, trajectory_done: int = 0) -> bytes:
+    """The Heartbeat payload an axis sends (8 bytes, byte 7 zero)."""
+    if not 0 <= axis_state <= 0xFF or not 0 <= procedure_result <= 0xFF or trajectory_done not in (0, 1):
+        raise ProtocolError(f"Heartbeat fields out of range: {axis_state!r}, {procedure_result!r}, {trajectory_done!r}")
+    return _S_HEARTBEAT.pack(_u32("axis_error", axis_error), axis_state, procedure_result, trajectory_done) + b"\0"
+
+
+def decode_heartbeat(data: bytes | bytearray) -> Heartbeat:
+    """Decode a Heartbeat payload (DLC 8; the reserved bits are ignored, as ODrive's tools do)."""
+    if len(data) != 8:
+        raise ProtocolError(f"Heartbeat: DLC {len(data)}, expected 8")
+    err, state, result, flags = _S_HEARTBEAT.unpack_from(data)
+    return Heartbeat(err, state, result, flags & 1)
+
+
+def encode_encoder_estimates(pos_bits: int, vel_bits: int) -> bytes:
+    """The Get_Encoder_Estimates payload from two float32 bit patterns."""
+    return _S_TWO_U32.pack(_u32("pos_bits", pos_bits), _u32("vel_bits", vel_bits))
+
+
+def decode_encoder_estimates(data: bytes | bytearray) -> EncoderEstimates:
+    """The two float32 bit patterns of a Get_Encoder_Estimates payload (DLC 8)."""
+    if len(data) != 8:
+        raise ProtocolError(f"Get_Encoder_Estimates: DLC {len(data)}, expected 8")
+    pos, vel = _S_TWO_U32.unpack(data)
+    return EncoderEstimates(pos, vel)
+
+
+def encode_set_input_torque(torque_bits: int) -> bytes:
+    """The Set_Input_Torque payload from a float32 bit pattern (bytes 4..7 zero)."""
+    return _S_TWO_U32.pack(_u32("torque_bits", torque_bits), 0)
+
+
+def decode_set_input_torque(data: bytes | bytearray) -> int:
+    """The float32 bit pattern of a Set_Input_Torque payload (DLC 8)."""
+    if len(data) != 8:
+        raise ProtocolError(f"Set_Input_Torque: DLC {len(data)}, expected 8")
+    return int(_S_TWO_U32.unpack(data)[0])
+
+
+def encode_set_axis_state(state: int) -> bytes:
+    """The Set_Axis_State payload (bytes 4..7 zero)."""
+    return _S_TWO_U32.pack(_u32("state", state), 0)
+
+
+def encode_set_controller_mode(control_mode: int, input_mode: int) -> bytes:
+    """The Set_Controller_Mode payload."""
+    return _S_TWO_U32.pack(_u32("control_mode", control_mode), _u32("input_mode", input_mode))
+
+
+def encode_clear_errors(identify: int = 0) -> bytes:
+    """The Clear_Errors payload (DLC 1, firmware 0.6)."""
+    if not 0 <= identify <= 0xFF:
+        raise ProtocolError(f"Identify = {identify!r} is not a uint8")
+    return bytes([identify])
+
+
+@functools.cache
+def database(path: Path = DBC_PATH) -> Database:
+    """The ODrive DBC loaded with cantools and checked against ``LAYOUTS`` (once per path)."""
+    if not path.is_file():
+        raise ProtocolError(f"DBC not found: {path}")
+    try:
+        db = cantools.database.load_file(str(path), database_format="dbc")
+    except Exception as exc:  # cantools raises its own ParseError family
+        raise ProtocolError(f"cannot load {path}: {exc}") from exc
+    if not isinstance(db, Database):
+        raise ProtocolError(f"{path} is not a CAN database")
+    for name, (cmd, dlc, layout) in LAYOUTS.items():
+        try:
+            msg = db.get_message_by_name(name)
+        except KeyError:
+            raise ProtocolError(f"{path.name} has no message {name}") from None
+        if msg.frame_id != cmd or msg.length != dlc or msg.is_extended_frame:
+            raise ProtocolError(f"{path.name} {name}: expected ID 0x{cmd:02X} DLC {dlc}, got 0x{msg.frame_id:X}")
+        got = tuple(
+            (s.name, s.start, s.length, "f" if s.is_float else "u")
+            for s in sorted(msg.signals, key=lambda s: s.start)
+            if s.byte_order == "little_endian" and not s.is_signed and s.scale == 1 and s.offset == 0
+        )
+        if got != layout:
+            raise ProtocolError(f"{path.name} {name}: layout {got} differs from the codecs' {layout}")
+    return db
+
+
+# ------------------------------------------------------------------ C generation ----
+_GENERATED_LINE = re.compile(r"generated by cantools version \S+ [^\n]*?\.$", re.MULTILINE)
+C_HEADER_NAME = "odrive.h"
+C_SOURCE_NAME = "odrive.c"
+
+
+def generate_c_sources(path: Path = DBC_PATH) -> dict[str, bytes]:
+    """``odrive.h`` / ``odrive.c``: cantools' C for the DBC (``floating_point_numbers=False``), date line fixed.
+
+    The float32 signals are ``float`` members in cantools' structs; the
+    firmware never computes with them: it copies their 4 bytes into a
+    ``uint32_t`` and converts with ``firmware/core/f32q.h``.
+    """
+    from cantools.database.can.c_source import generate
+
+    header, source, _fuzzer, _makefile = generate(
+        database(path), "odrive", C_HEADER_NAME, C_SOURCE_NAME, "odrive_fuzzer.c", floating_point_numbers=False
+    )
+    fixed = f"generated by cantools from {path.name} (twmr codegen)."
+    out: dict[str, bytes] = {}
+    for name, text in ((C_HEADER_NAME, header), (C_SOURCE_NAME, source)):
+        text, n = _GENERATED_LINE.subn(fixed, text)
+        if n != 1:
+            raise ProtocolError(f"cantools output for {name} lacks the expected 'generated by cantools' line")
+        out[name] = text.encode()
+    return out
