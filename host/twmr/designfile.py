@@ -43,6 +43,66 @@ def _default_ranges() -> dict[str, float | None]:
     return {n: r for n, _, r in RANGE_SIGNALS}
 
 
+#: The bus profiles: ``twmr`` (every node speaks firmware/can/twmr.dbc) or ``odrive`` (two ODrive axes on
+#: CANSimple, firmware/can/odrive.dbc, plus a raw IMU).
+BUS_PROFILES = ("twmr", "odrive")
+#: Classic CAN bit rates the ports and ODrive's firmware support.
+BUS_BITRATES = (125_000, 250_000, 500_000, 1_000_000)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """``[bus]`` and ``[odrive]``: which nodes the firmware meets on CAN, and the motor drivers' mechanics.
+
+    Parameters
+    ----------
+    profile : ``"twmr"`` (the default; the ODrive keys are then unused) or ``"odrive"``.
+    left_node_id, right_node_id : CANSimple node IDs of the left and right wheel's ODrive axis (0..63).
+    bitrate_bps : CAN bit rate.
+    encoder_rate_hz : rate of each axis' cyclic Get_Encoder_Estimates (``encoder_msg_rate_ms = 1000 / rate``).
+    gear_ratio : motor turns per wheel turn (>= 1 for a reduction); torque at the motor = wheel torque / ratio.
+    direction_left, direction_right : +1 or -1: the sign from the wheel's forward rotation to the motor's
+        positive turns (mirror-mounted motors have opposite signs).
+    motor_torque_limit_nm : the torque limit at the motor shaft (the ODrive's own ``controller.config``
+        limit should be set to it too; docs/stm32.md).
+    watchdog_timeout_s : the ODrive axis' CAN watchdog (``axis.config.watchdog_timeout``).
+    """
+
+    profile: str = "twmr"
+    left_node_id: int = 0
+    right_node_id: int = 1
+    bitrate_bps: int = 1_000_000
+    encoder_rate_hz: float = 200.0
+    gear_ratio: float = 1.0
+    direction_left: int = 1
+    direction_right: int = -1
+    motor_torque_limit_nm: float = 60.0
+    watchdog_timeout_s: float = 0.05
+
+    @property
+    def encoder_period_ms(self) -> float:
+        """``axis.config.can.encoder_msg_rate_ms``."""
+        return 1000.0 / self.encoder_rate_hz
+
+
+_BUS_KEYS: dict[str, dict[str, str]] = {
+    "bus": {
+        "profile": "profile",
+        "left_node_id": "left_node_id",
+        "right_node_id": "right_node_id",
+        "bitrate_bps": "bitrate_bps",
+        "encoder_rate_hz": "encoder_rate_hz",
+    },
+    "odrive": {
+        "gear_ratio": "gear_ratio",
+        "direction_left": "direction_left",
+        "direction_right": "direction_right",
+        "motor_torque_limit_nm": "motor_torque_limit_nm",
+        "watchdog_timeout_s": "watchdog_timeout_s",
+    },
+}
+
+
 @dataclass(frozen=True)
 class DesignFile:
     """A resolved design: plant, sampling, nominal law, sliding mode, actuator, fixed-point choices."""
@@ -73,12 +133,23 @@ class DesignFile:
     margin: float = 1.25
     ranges: dict[str, float | None] = field(default_factory=_default_ranges)
     formats: dict[str, int] = field(default_factory=dict)
+    bus: BusConfig = field(default_factory=BusConfig)
     source: str = "<defaults>"
 
+    def __post_init__(self) -> None:
+        if isinstance(self.bus, dict):  # from asdict() (twmr.variants.design_from)
+            object.__setattr__(self, "bus", BusConfig(**self.bus))
+
     def canonical(self) -> str:
-        """Sorted, fully resolved JSON of the design values (``source`` excluded): the hashed text."""
+        """Sorted, fully resolved JSON of the design values (``source`` excluded): the hashed text.
+
+        The bus table enters only when it differs from the default ``BusConfig()``, so every design
+        written before the table existed keeps its hash.
+        """
         d = asdict(self)
         d.pop("source")
+        if self.bus == BusConfig():
+            d.pop("bus")
         d["spec"] = "twmr fixed-point OISMC spec 1 (docs/fixed-point.md)"
         return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
 
@@ -130,12 +201,22 @@ def parse_design(data: dict[str, Any], source: str = "<dict>") -> DesignFile:
     """Validate a parsed TOML table into a ``DesignFile`` (CodegenError naming the bad key)."""
     base = DesignFile()
     kw: dict[str, Any] = {"source": source}
+    bus_kw: dict[str, Any] = {}
     for section, table in data.items():
         if section in ("ranges", "formats"):
             continue
+        if section in _BUS_KEYS:
+            if not isinstance(table, dict):
+                raise CodegenError(f"{source}: [{section}] must be a table")
+            for key, value in table.items():
+                if key not in _BUS_KEYS[section]:
+                    raise CodegenError(f"{source}: unknown key {section}.{key}; known: {', '.join(_BUS_KEYS[section])}")
+                bus_kw[_BUS_KEYS[section][key]] = value
+            continue
         if section not in _SECTIONS:
             raise CodegenError(
-                f"{source}: unknown section [{section}]; known: {', '.join([*_SECTIONS, 'ranges', 'formats'])}"
+                f"{source}: unknown section [{section}]; known: "
+                f"{', '.join([*_SECTIONS, 'ranges', 'formats', *_BUS_KEYS])}"
             )
         if not isinstance(table, dict):
             raise CodegenError(f"{source}: [{section}] must be a table")
@@ -180,12 +261,65 @@ def parse_design(data: dict[str, Any], source: str = "<dict>") -> DesignFile:
     for name in ("sliding", "disturbance_estimate"):
         if name in kw and not isinstance(kw[name], bool):
             raise CodegenError(f"{source}: {name} must be true or false, got {kw[name]!r}")
+    kw["bus"] = _parse_bus(bus_kw, source)
     d = replace(base, **kw)
+    _check_bus(d, source)
     if not d.margin >= 1.0:
         raise CodegenError(
             f"{source}: fixedpoint.margin must be >= 1 (a safety factor on every range), got {d.margin:g}"
         )
     return d
+
+
+def _parse_bus(kw: dict[str, Any], source: str) -> BusConfig:
+    """Validate the ``[bus]`` / ``[odrive]`` keys (CodegenError naming the key)."""
+    if "profile" in kw and kw["profile"] not in BUS_PROFILES:
+        raise CodegenError(f"{source}: bus.profile must be one of {', '.join(BUS_PROFILES)}, got {kw['profile']!r}")
+    for name in ("left_node_id", "right_node_id"):
+        if name in kw:
+            v = kw[name]
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 63:
+                raise CodegenError(f"{source}: bus.{name} must be a CANSimple node ID 0..63, got {v!r}")
+    if "bitrate_bps" in kw and (isinstance(kw["bitrate_bps"], bool) or kw["bitrate_bps"] not in BUS_BITRATES):
+        raise CodegenError(
+            f"{source}: bus.bitrate_bps must be one of {', '.join(map(str, BUS_BITRATES))}, got {kw['bitrate_bps']!r}"
+        )
+    for name in ("direction_left", "direction_right"):
+        if name in kw and (isinstance(kw[name], bool) or kw[name] not in (1, -1)):
+            raise CodegenError(f"{source}: odrive.{name} must be 1 or -1, got {kw[name]!r}")
+    for name in ("encoder_rate_hz", "gear_ratio", "motor_torque_limit_nm", "watchdog_timeout_s"):
+        if name in kw:
+            v = _number(name, kw[name])
+            if v <= 0:
+                raise CodegenError(f"{source}: {name} must be positive, got {v:g}")
+            kw[name] = v
+    bus = BusConfig(**kw)
+    if bus.left_node_id == bus.right_node_id:
+        raise CodegenError(f"{source}: bus.left_node_id and bus.right_node_id are both {bus.left_node_id}")
+    return bus
+
+
+def _check_bus(d: DesignFile, source: str) -> None:
+    """Cross-checks of the ODrive profile against the controller's sampling and torque limit."""
+    b = d.bus
+    if b.profile != "odrive":
+        return
+    if b.encoder_rate_hz * d.ts_s < 1.0 - 1e-9:
+        raise CodegenError(
+            f"{source}: bus.encoder_rate_hz = {b.encoder_rate_hz:g} gives fewer than one encoder estimate per "
+            f"control period (Ts = {d.ts_s * 1e3:g} ms needs >= {1.0 / d.ts_s:g} Hz)"
+        )
+    need = d.torque_limit_nm / b.gear_ratio
+    if need > b.motor_torque_limit_nm * (1 + 1e-12):
+        raise CodegenError(
+            f"{source}: actuator.torque_limit_nm = {d.torque_limit_nm:g} N*m at the wheel is {need:g} N*m at the motor "
+            f"(gear ratio {b.gear_ratio:g}), above odrive.motor_torque_limit_nm = {b.motor_torque_limit_nm:g}"
+        )
+    if b.watchdog_timeout_s <= d.ts_s:
+        raise CodegenError(
+            f"{source}: odrive.watchdog_timeout_s = {b.watchdog_timeout_s:g} s must exceed one control period "
+            f"({d.ts_s:g} s), or every jitter trips the ODrive's watchdog"
+        )
 
 
 def load_design(path: Path | str | None = None) -> DesignFile:
