@@ -196,6 +196,7 @@ def generate_all(df: DesignFile) -> tuple[dict[str, bytes], list[str]]:
     proto, note = protocol_sources()
     files.update(proto)
     files.update(odrive.generate_c_sources())
+    files.update(odrive.generate_config(df))
     return dict(sorted(files.items())), [note] if note else []
 
 

@@ -309,6 +309,11 @@ def _check_bus(d: DesignFile, source: str) -> None:
             f"{source}: bus.encoder_rate_hz = {b.encoder_rate_hz:g} gives fewer than one encoder estimate per "
             f"control period (Ts = {d.ts_s * 1e3:g} ms needs >= {1.0 / d.ts_s:g} Hz)"
         )
+    if abs(b.encoder_period_ms - round(b.encoder_period_ms)) > 1e-9:
+        raise CodegenError(
+            f"{source}: bus.encoder_rate_hz = {b.encoder_rate_hz:g} is not a whole number of milliseconds per "
+            f"message (ODrive's encoder_msg_rate_ms is an integer)"
+        )
     need = d.torque_limit_nm / b.gear_ratio
     if need > b.motor_torque_limit_nm * (1 + 1e-12):
         raise CodegenError(
