@@ -190,13 +190,14 @@ def protocol_sources() -> tuple[dict[str, bytes], str | None]:
 
 def generate_all(df: DesignFile) -> tuple[dict[str, bytes], list[str]]:
     """Every file of ``firmware/generated/`` and notes about skipped parts."""
-    from . import odrive
+    from . import estimator, odrive
 
     files = generate(df)
     proto, note = protocol_sources()
     files.update(proto)
     files.update(odrive.generate_c_sources())
     files.update(odrive.generate_config(df))
+    files.update(estimator.generate_config(df))
     return dict(sorted(files.items())), [note] if note else []
 
 

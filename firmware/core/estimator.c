@@ -1,0 +1,85 @@
+/* The attitude estimator (estimator.h); twmr.estimator.step is its line-for-line twin. */
+#include "estimator.h"
+
+#include <string.h>
+
+#define INT32_LIM 2147483647
+#define INT16_LIM 32767
+
+/* (v + 2^(n-1)) >> n: n >= 1 by construction; >> of a negative int64 is arithmetic (gcc, clang, arm-none-eabi). */
+static int64_t round_shift(int64_t v, uint8_t n)
+{
+    return (v + ((int64_t)1 << (n - 1u))) >> n;
+}
+
+static void saturated(est_state *st_p, uint32_t flag)
+{
+    st_p->saturation_flags |= flag;
+    st_p->saturation_count++;
+}
+
+static int64_t clamp(int64_t v, int64_t lim, est_state *st_p, uint32_t flag)
+{
+    if (v > lim) {
+        saturated(st_p, flag);
+        return lim;
+    }
+    if (v < -lim) {
+        saturated(st_p, flag);
+        return -lim;
+    }
+    return v;
+}
+
+void est_init(est_state *st_p)
+{
+    memset(st_p, 0, sizeof *st_p);
+}
+
+void est_reset(est_state *st_p)
+{
+    st_p->primed = 0u;
+}
+
+void est_step(const est_config *cfg_p, est_state *st_p, const est_imu *imu_p, int16_t speed_left_raw,
+              int16_t speed_right_raw, est_output *out_p)
+{
+    int64_t rate, rate_z, dsum, drate, s, s2, s3, meas, pred, e, ez;
+    int32_t speed_sum = (int32_t)speed_left_raw + (int32_t)speed_right_raw;
+    st_p->saturation_flags = 0u;
+    rate = (int64_t)imu_p->gyro_y * ((int64_t)1 << EST_BIAS_FRAC) - st_p->bias;
+    if (st_p->primed != 0u) {
+        dsum = (int64_t)speed_sum - st_p->sum_prev;
+        drate = rate - st_p->rate_prev;
+    } else {
+        dsum = 0;
+        drate = 0;
+    }
+    s = round_shift(dsum * cfg_p->c_dv + drate * cfg_p->c_dr + (int64_t)imu_p->acc_x * cfg_p->c_ax, cfg_p->s_acc);
+    s = clamp(s, (int64_t)1 << EST_THETA_FRAC, st_p, EST_FLAG_S);
+    s2 = round_shift(s * s, EST_THETA_FRAC);
+    s3 = round_shift(s2 * s, EST_THETA_FRAC);
+    meas = s + round_shift(s3 * EST_SIXTH_Q32, 32);
+    if (st_p->primed != 0u) {
+        pred = st_p->theta + round_shift(rate * cfg_p->c_dt, cfg_p->s_dt);
+        e = meas - pred;
+        st_p->theta = (int32_t)clamp(pred + round_shift(e * cfg_p->k1, cfg_p->s_k1), INT32_LIM, st_p, EST_FLAG_THETA);
+        st_p->bias = (int32_t)clamp(st_p->bias + round_shift(e * cfg_p->k2, cfg_p->s_k2), cfg_p->bias_max, st_p,
+                                    EST_FLAG_BIAS);
+    } else {
+        st_p->theta = (int32_t)meas; /* |meas| <= 2^28 (1 + 1/6) */
+        st_p->primed = 1u;
+    }
+    st_p->sum_prev = speed_sum;
+    st_p->rate_prev = rate;
+    out_p->pitch_raw = (int16_t)clamp(round_shift(st_p->theta, EST_THETA_FRAC - EST_PITCH_FRAC), INT16_LIM, st_p,
+                                      EST_FLAG_PITCH);
+    out_p->pitch_rate_raw = (int16_t)clamp(round_shift(rate * cfg_p->c_rate, cfg_p->s_rate), INT16_LIM, st_p,
+                                           EST_FLAG_RATE);
+    rate_z = (int64_t)imu_p->gyro_z * ((int64_t)1 << EST_BIAS_FRAC) - st_p->bias_z;
+    out_p->yaw_rate_raw = (int16_t)clamp(round_shift(rate_z * cfg_p->c_yaw, cfg_p->s_yaw), INT16_LIM, st_p,
+                                         EST_FLAG_YAW);
+    ez = rate_z - round_shift(((int64_t)speed_left_raw - speed_right_raw) * cfg_p->c_ye, cfg_p->s_ye);
+    st_p->bias_z = (int32_t)clamp(st_p->bias_z + round_shift(ez * cfg_p->kz, cfg_p->s_kz), cfg_p->bias_max, st_p,
+                                  EST_FLAG_BIAS_Z);
+}
