@@ -314,3 +314,28 @@ def generate_config(df: DesignFile) -> dict[str, bytes]:
         "",
     ]
     return {BUS_CONFIG_HEADER: "\n".join(lines).encode()}
+
+
+def frames_per_step(df: DesignFile, *, imu_frame: bool = True) -> dict[str, float]:
+    """Worst-case CANSimple frames per control period Ts on the ODrive profile, by message (8-byte frames).
+
+    Two Set_Input_Torque (one per axis, every step), two Get_Encoder_Estimates streams at the configured rate,
+    two heartbeats at ODrive's default 100 ms, and (HIL or a CAN IMU node) one IMU frame per step.
+    """
+    ts = df.ts_s
+    out = {
+        "Set_Input_Torque": 2.0,
+        "Get_Encoder_Estimates": 2.0 * df.bus.encoder_rate_hz * ts,
+        "Heartbeat": 2.0 * ts / 0.1,
+    }
+    if imu_frame:
+        out["Imu"] = 1.0
+    return out
+
+
+def bus_load(df: DesignFile, *, imu_frame: bool = True) -> float:
+    """Fraction of the bus at ``[bus] bitrate_bps`` (worst-case stuffing, ``protocol.worst_case_frame_bits``)."""
+    from .protocol import worst_case_frame_bits
+
+    frames = sum(frames_per_step(df, imu_frame=imu_frame).values())
+    return frames * worst_case_frame_bits(8) / (df.bus.bitrate_bps * df.ts_s)
