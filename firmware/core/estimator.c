@@ -3,22 +3,33 @@
 
 #include <string.h>
 
+#if defined(__GNUC__)
+#define EST_INLINE static inline __attribute__((always_inline))
+#else
+#define EST_INLINE static inline
+#endif
+
 #define INT32_LIM 2147483647
 #define INT16_LIM 32767
 
 /* (v + 2^(n-1)) >> n: n >= 1 by construction; >> of a negative int64 is arithmetic (gcc, clang, arm-none-eabi). */
-static int64_t round_shift(int64_t v, uint8_t n)
+EST_INLINE int64_t round_shift(int64_t v, uint8_t n)
 {
     return (v + ((int64_t)1 << (n - 1u))) >> n;
 }
 
-static void saturated(est_state *st_p, uint32_t flag)
+EST_INLINE int64_t mul32(int32_t a, int32_t b)
+{
+    return (int64_t)a * b;
+}
+
+EST_INLINE void saturated(est_state *st_p, uint32_t flag)
 {
     st_p->saturation_flags |= flag;
     st_p->saturation_count++;
 }
 
-static int64_t clamp(int64_t v, int64_t lim, est_state *st_p, uint32_t flag)
+EST_INLINE int64_t clamp(int64_t v, int64_t lim, est_state *st_p, uint32_t flag)
 {
     if (v > lim) {
         saturated(st_p, flag);
@@ -55,11 +66,13 @@ void est_step(const est_config *cfg_p, est_state *st_p, const est_imu *imu_p, in
         dsum = 0;
         drate = 0;
     }
-    s = round_shift(dsum * cfg_p->c_dv + drate * cfg_p->c_dr + (int64_t)imu_p->acc_x * cfg_p->c_ax, cfg_p->s_acc);
+    /* |dsum| <= 2^17 and |acc_x| <= 2^15: 32 x 32 -> 64-bit products (one smull each on the M4) */
+    s = round_shift(mul32((int32_t)dsum, cfg_p->c_dv) + drate * cfg_p->c_dr + mul32(imu_p->acc_x, cfg_p->c_ax),
+                    cfg_p->s_acc);
     s = clamp(s, (int64_t)1 << EST_THETA_FRAC, st_p, EST_FLAG_S);
-    s2 = round_shift(s * s, EST_THETA_FRAC);
-    s3 = round_shift(s2 * s, EST_THETA_FRAC);
-    meas = s + round_shift(s3 * EST_SIXTH_Q32, 32);
+    s2 = round_shift(mul32((int32_t)s, (int32_t)s), EST_THETA_FRAC); /* |s| <= 2^28 */
+    s3 = round_shift(mul32((int32_t)s2, (int32_t)s), EST_THETA_FRAC);
+    meas = s + round_shift(mul32((int32_t)s3, EST_SIXTH_Q32), 32);
     if (st_p->primed != 0u) {
         pred = st_p->theta + round_shift(rate * cfg_p->c_dt, cfg_p->s_dt);
         e = meas - pred;
@@ -79,7 +92,7 @@ void est_step(const est_config *cfg_p, est_state *st_p, const est_imu *imu_p, in
     rate_z = (int64_t)imu_p->gyro_z * ((int64_t)1 << EST_BIAS_FRAC) - st_p->bias_z;
     out_p->yaw_rate_raw = (int16_t)clamp(round_shift(rate_z * cfg_p->c_yaw, cfg_p->s_yaw), INT16_LIM, st_p,
                                          EST_FLAG_YAW);
-    ez = rate_z - round_shift(((int64_t)speed_left_raw - speed_right_raw) * cfg_p->c_ye, cfg_p->s_ye);
+    ez = rate_z - round_shift(mul32((int32_t)speed_left_raw - speed_right_raw, cfg_p->c_ye), cfg_p->s_ye);
     st_p->bias_z = (int32_t)clamp(st_p->bias_z + round_shift(ez * cfg_p->kz, cfg_p->s_kz), cfg_p->bias_max, st_p,
                                   EST_FLAG_BIAS_Z);
 }

@@ -1,0 +1,109 @@
+"""Instructions per step of the attitude estimator on the emulated Cortex-M4, checked bit for bit, and its size.
+
+Run from the repository root (needs gcc-arm-none-eabi and qemu-system-arm: hil/arm/install.sh)::
+
+    .venv/bin/python bench/bench_estimator_pil.py [--seed N]
+
+Builds ``firmware/ports/qemu-mps2/est_pil_main.c`` + ``firmware/core/estimator.c`` + the generated
+``estimator_config.c`` with the STM32 image's flags (``firmware/ports/stm32f4/arm-flags.mk``), steps it
+under QEMU mps2-an386 (``-icount shift=0``: deterministic instruction counts) over the estimator's inputs
+of a closed-loop case3-matched run (IMU model + estimator twin + twin controller, 2 s held still first),
+compares every output and state word with the twin, and prints the mean instructions per ``est_step``
+(baseline: the same loop around an empty function, measured in the same run) and ``est_step``'s code size.
+Instruction counts do not depend on the machine's load; the load average is printed anyway.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from twmr import estimator as est
+from twmr import imuloop
+from twmr.designfile import REPO_ROOT, load_design
+
+PORT = REPO_ROOT / "firmware" / "ports" / "qemu-mps2"
+SRCS = (PORT / "est_pil_main.c", PORT / "semihost.c", REPO_ROOT / "firmware/core/estimator.c",
+        REPO_ROOT / "firmware/generated/estimator_config.c")  # fmt: skip
+
+
+def arm_flags() -> tuple[list[str], list[str], list[str]]:
+    mk = (
+        "include firmware/ports/stm32f4/arm-flags.mk\n"
+        "p:\n\t@echo $(ARM_CFLAGS)\n\t@echo $(ARM_LDFLAGS)\n\t@echo $(ARM_LIBS)\n"
+    )
+    out = subprocess.run(["make", "-s", "-f", "-", "p"], input=mk, text=True, capture_output=True, check=True,
+                         cwd=REPO_ROOT).stdout.splitlines()  # fmt: skip
+    return out[0].split(), out[1].split(), out[2].split()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    for tool in ("arm-none-eabi-gcc", "qemu-system-arm"):
+        if shutil.which(tool) is None:
+            print(f"bench_estimator_pil: {tool} not found (hil/arm/install.sh)", file=sys.stderr)
+            return 1
+    cflags, ldflags, libs = arm_flags()
+    df = load_design("design/odrive.toml")
+    trace: list = []
+    imuloop.run_with_imu(df, "case3-matched", args.seed, trace=trace)
+    cfg = est.estimator_config(df)
+    st, out = est.EstState(), est.EstOutput()
+    want, recs = [], []
+    for imu, sl, sr, _words in trace:
+        recs.append([*imu, sl, sr])
+        est.step(cfg, st, imu, sl, sr, out)
+        rp = st.rate_prev & 0xFFFFFFFFFFFFFFFF
+        want.append([*out.words(), st.theta, st.bias, st.bias_z, st.sum_prev, rp & 0xFFFFFFFF, rp >> 32, st.primed,
+                     st.saturation_count, st.saturation_flags])  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        elf = t / "est-pil.elf"
+        inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(PORT)]
+        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, *ldflags, "-T", str(PORT / "mps2_an386.ld"),
+                        *map(str, SRCS), *libs, "-o", str(elf)], check=True)  # fmt: skip
+        obj = t / "estimator.o"
+        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, "-c", str(SRCS[2]), "-o", str(obj)], check=True)
+        nm = subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], capture_output=True, text=True,
+                            check=True).stdout  # fmt: skip
+        size = {ln.split()[3]: int(ln.split()[1], 16) for ln in nm.splitlines() if len(ln.split()) == 4}
+        (t / "in.bin").write_bytes((np.array(recs, dtype=np.int64) & 0xFFFFFFFF).astype(np.uint32).tobytes())
+        res = subprocess.run(
+            ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none", "-serial", "none",
+             "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel", str(elf),
+             "-append", f"{t / 'in.bin'} {t / 'out.bin'}"],
+            capture_output=True, text=True, timeout=600, check=False,
+        )  # fmt: skip
+        if res.returncode != 0:
+            print(res.stdout, res.stderr, file=sys.stderr)
+            return 1
+        got = np.frombuffer((t / "out.bin").read_bytes(), dtype=np.int32).reshape(-1, 12).astype(np.int64)
+    wantarr = np.array(want, dtype=np.int64)
+    wantarr = np.where(wantarr >= 1 << 31, wantarr - (1 << 32), wantarr)
+    mismatches = int(np.count_nonzero(np.any(got != wantarr, axis=1)))
+    kv = dict(re.findall(r"(\w+)=(\d+)", res.stdout + res.stderr))
+    per_tick = int(kv["calib_instr"]) / int(kv["calib_ticks"])
+    n = int(kv["records"])
+    instr = (int(kv["ticks_step"]) - int(kv["ticks_base"])) * per_tick / n
+    print(f"load average {os.getloadavg()[0]:.2f} (instruction counts are load-independent)")
+    print(
+        f"records {n}, C (Cortex-M4, {' '.join(f for f in cflags if f.startswith('-O'))}) vs twin: "
+        f"{mismatches} mismatches"
+    )
+    print(f"est_step: {instr:.1f} instructions per step (mean, {per_tick:.2f} instructions per SysTick tick)")
+    print(f"est_step code size: {size.get('est_step', 0)} bytes")
+    return 0 if mismatches == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
