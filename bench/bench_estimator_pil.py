@@ -69,7 +69,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         elf = t / "est-pil.elf"
-        inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(PORT)]
+        inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(REPO_ROOT / "firmware/generated"), "-I", str(PORT)]
         subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, *ldflags, "-T", str(PORT / "mps2_an386.ld"),
                         *map(str, SRCS), *libs, "-o", str(elf)], check=True)  # fmt: skip
         obj = t / "estimator.o"

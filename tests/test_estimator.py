@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import shutil
 import subprocess
-from dataclasses import astuple
 from pathlib import Path
 
 import numpy as np
@@ -27,20 +26,24 @@ CFG = est.estimator_config(DF)
 I32 = 2**31 - 1
 
 
-@pytest.fixture(scope="module", params=["asan-ubsan", "O2"])
-def harness(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def build(out: Path, gen: Path, flags: tuple[str, ...]) -> Path:
+    """The harness with the shifts of ``gen/estimator_config.h`` (and its EST_CONFIG)."""
     gcc = shutil.which("gcc")
     if gcc is None:
         pytest.fail("gcc is required for the estimator C tests")
-    exe = tmp_path_factory.mktemp("est") / "estimator_main"
+    srcs = (HARNESS, CORE / "estimator.c", gen / "estimator_config.c")
+    subprocess.run([gcc, *WARN, *flags, f"-I{CORE}", f"-I{gen}", *map(str, srcs), "-o", str(out)], check=True)
+    return out
+
+
+@pytest.fixture(scope="module", params=["asan-ubsan", "O2"])
+def harness(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
     flags = SAN if request.param == "asan-ubsan" else ("-O2",)
-    srcs = (HARNESS, CORE / "estimator.c", GEN / "estimator_config.c")
-    subprocess.run([gcc, *WARN, *flags, f"-I{CORE}", *map(str, srcs), "-o", str(exe)], check=True)
-    return exe
+    return build(tmp_path_factory.mktemp("est") / "estimator_main", GEN, flags)
 
 
 def _cfg_words(cfg: est.EstConfig) -> np.ndarray:
-    return np.array([v & 0xFFFFFFFF for v in astuple(cfg)], dtype=np.uint64).astype(np.uint32)
+    return np.array([getattr(cfg, f) & 0xFFFFFFFF for f in est.C_FIELDS], dtype=np.uint64).astype(np.uint32)
 
 
 def _record(imu: ImuSample, sl: int, sr: int, words: list[int]) -> list[int]:
@@ -76,13 +79,12 @@ def _compare(exe: Path, cfg: est.EstConfig, recs: list[list[int]]) -> None:
 
 
 def test_generated_config_is_the_python_quantiser_of_the_default_design(tmp_path: Path) -> None:
-    exe = tmp_path / "gen"
-    srcs = (HARNESS, CORE / "estimator.c", GEN / "estimator_config.c")
-    subprocess.run(["gcc", *WARN, "-O2", f"-I{CORE}", *map(str, srcs), "-o", str(exe)], check=True)
+    exe = build(tmp_path / "gen", GEN, ("-O2",))
     res = subprocess.run([str(exe), "generated"], input=b"", capture_output=True, check=True)
-    assert np.array_equal(
-        np.frombuffer(res.stdout[:80], dtype=np.uint32), _cfg_words(est.estimator_config(load_design()))
-    )
+    cfg = est.estimator_config(load_design())
+    words = np.frombuffer(res.stdout, dtype=np.uint32)
+    assert np.array_equal(words[:12], _cfg_words(cfg))
+    assert list(words[12:20]) == [getattr(cfg, f) for f in est.SHIFT_FIELDS]
 
 
 def test_c_equals_twin_on_a_closed_loop_trajectory(harness: Path) -> None:
@@ -116,10 +118,19 @@ def _random_records(rng: np.random.Generator, n: int, cfg: est.EstConfig) -> lis
 def test_c_equals_twin_on_random_vectors_over_the_full_ranges(harness: Path) -> None:
     rng = np.random.default_rng(4)
     _compare(harness, CFG, _random_records(rng, 6000, CFG))
-    # another design's constants (Ts = 10 ms, the default gear) through the same C
-    cfg2 = est.estimator_config(DF.with_(ts_s=0.01))
+
+
+def test_c_equals_twin_for_another_designs_constants(tmp_path: Path) -> None:
+    """Ts = 10 ms: other coefficients and shifts, generated and compiled into their own harness."""
+    df2 = DF.with_(ts_s=0.01)
+    cfg2 = est.estimator_config(df2)
     assert cfg2 != CFG
-    _compare(harness, cfg2, _random_records(rng, 2000, cfg2))
+    gen = tmp_path / "gen"
+    gen.mkdir()
+    for name, data in est.generate_config(df2).items():
+        (gen / name).write_bytes(data)
+    exe = build(tmp_path / "est2", gen, SAN)
+    _compare(exe, cfg2, _random_records(np.random.default_rng(5), 2000, cfg2))
 
 
 def _edge(gyro_y: int = 0, acc_x: int = 0, gyro_z: int = 0, sl: int = 0, sr: int = 0, theta: int = 0,

@@ -12,10 +12,10 @@
 #define INT32_LIM 2147483647
 #define INT16_LIM 32767
 
-/* (v + 2^(n-1)) >> n: n >= 1 by construction; >> of a negative int64 is arithmetic (gcc, clang, arm-none-eabi). */
-EST_INLINE int64_t round_shift(int64_t v, uint8_t n)
+/* (v + 2^(n-1)) >> n with n a compile-time constant >= 1; >> of a negative int64 is arithmetic (gcc, clang, arm-none-eabi). */
+EST_INLINE int64_t round_shift(int64_t v, int n)
 {
-    return (v + ((int64_t)1 << (n - 1u))) >> n;
+    return (v + ((int64_t)1 << (n - 1))) >> n;
 }
 
 EST_INLINE int64_t mul32(int32_t a, int32_t b)
@@ -68,16 +68,16 @@ void est_step(const est_config *cfg_p, est_state *st_p, const est_imu *imu_p, in
     }
     /* |dsum| <= 2^17 and |acc_x| <= 2^15: 32 x 32 -> 64-bit products (one smull each on the M4) */
     s = round_shift(mul32((int32_t)dsum, cfg_p->c_dv) + drate * cfg_p->c_dr + mul32(imu_p->acc_x, cfg_p->c_ax),
-                    cfg_p->s_acc);
+                    EST_S_ACC);
     s = clamp(s, (int64_t)1 << EST_THETA_FRAC, st_p, EST_FLAG_S);
     s2 = round_shift(mul32((int32_t)s, (int32_t)s), EST_THETA_FRAC); /* |s| <= 2^28 */
     s3 = round_shift(mul32((int32_t)s2, (int32_t)s), EST_THETA_FRAC);
     meas = s + round_shift(mul32((int32_t)s3, EST_SIXTH_Q32), 32);
     if (st_p->primed != 0u) {
-        pred = st_p->theta + round_shift(rate * cfg_p->c_dt, cfg_p->s_dt);
+        pred = st_p->theta + round_shift(rate * cfg_p->c_dt, EST_S_DT);
         e = meas - pred;
-        st_p->theta = (int32_t)clamp(pred + round_shift(e * cfg_p->k1, cfg_p->s_k1), INT32_LIM, st_p, EST_FLAG_THETA);
-        st_p->bias = (int32_t)clamp(st_p->bias + round_shift(e * cfg_p->k2, cfg_p->s_k2), cfg_p->bias_max, st_p,
+        st_p->theta = (int32_t)clamp(pred + round_shift(e * cfg_p->k1, EST_S_K1), INT32_LIM, st_p, EST_FLAG_THETA);
+        st_p->bias = (int32_t)clamp(st_p->bias + round_shift(e * cfg_p->k2, EST_S_K2), cfg_p->bias_max, st_p,
                                     EST_FLAG_BIAS);
     } else {
         st_p->theta = (int32_t)meas; /* |meas| <= 2^28 (1 + 1/6) */
@@ -87,12 +87,12 @@ void est_step(const est_config *cfg_p, est_state *st_p, const est_imu *imu_p, in
     st_p->rate_prev = rate;
     out_p->pitch_raw = (int16_t)clamp(round_shift(st_p->theta, EST_THETA_FRAC - EST_PITCH_FRAC), INT16_LIM, st_p,
                                       EST_FLAG_PITCH);
-    out_p->pitch_rate_raw = (int16_t)clamp(round_shift(rate * cfg_p->c_rate, cfg_p->s_rate), INT16_LIM, st_p,
+    out_p->pitch_rate_raw = (int16_t)clamp(round_shift(rate * cfg_p->c_rate, EST_S_RATE), INT16_LIM, st_p,
                                            EST_FLAG_RATE);
     rate_z = (int64_t)imu_p->gyro_z * ((int64_t)1 << EST_BIAS_FRAC) - st_p->bias_z;
-    out_p->yaw_rate_raw = (int16_t)clamp(round_shift(rate_z * cfg_p->c_yaw, cfg_p->s_yaw), INT16_LIM, st_p,
+    out_p->yaw_rate_raw = (int16_t)clamp(round_shift(rate_z * cfg_p->c_yaw, EST_S_YAW), INT16_LIM, st_p,
                                          EST_FLAG_YAW);
-    ez = rate_z - round_shift(mul32((int32_t)speed_left_raw - speed_right_raw, cfg_p->c_ye), cfg_p->s_ye);
-    st_p->bias_z = (int32_t)clamp(st_p->bias_z + round_shift(ez * cfg_p->kz, cfg_p->s_kz), cfg_p->bias_max, st_p,
+    ez = rate_z - round_shift(mul32((int32_t)speed_left_raw - speed_right_raw, cfg_p->c_ye), EST_S_YE);
+    st_p->bias_z = (int32_t)clamp(st_p->bias_z + round_shift(ez * cfg_p->kz, EST_S_KZ), cfg_p->bias_max, st_p,
                                   EST_FLAG_BIAS_Z);
 }

@@ -11,6 +11,8 @@
 
 #include <stdint.h>
 
+#include "estimator_config.h" /* generated: the maps' shifts EST_S_* (compile-time constants) */
+
 #define EST_THETA_FRAC 28 /* pitch state: Q28 rad */
 #define EST_BIAS_FRAC 16  /* bias states and corrected rates: 2^-16 gyro LSB */
 #define EST_PITCH_FRAC 13 /* pitch_raw: 2^-13 rad (docs/interfaces.md) */
@@ -25,18 +27,21 @@
 #define EST_FLAG_BIAS_Z (1u << 6)
 
 /* Every multiply is a 64-bit product of an int32 coefficient narrowed by a
- * rounding shift; each shift keeps the worst-case accumulator below 2^62. */
+ * rounding shift (EST_S_* of estimator_config.h, one per map); each shift keeps
+ * the worst-case accumulator below 2^62. */
 typedef struct {
-    int32_t c_dt;  uint8_t s_dt;   /* rate -> pitch increment over Ts */
-    int32_t c_dv;  int32_t c_dr;  int32_t c_ax;  uint8_t s_acc; /* d(speed sum), d(rate), acc_x -> sin(pitch) */
-    int32_t k1;    uint8_t s_k1;   /* pitch gain */
-    int32_t k2;    uint8_t s_k2;   /* bias gain */
-    int32_t c_rate; uint8_t s_rate; /* corrected rate -> pitch_rate_raw (2^-10 rad/s) */
-    int32_t c_yaw; uint8_t s_yaw;  /* corrected yaw gyro -> yaw_rate_raw (2^-10 rad/s, eq. 3.39 sign) */
-    int32_t c_ye;  uint8_t s_ye;   /* speed difference -> expected yaw gyro */
-    int32_t kz;    uint8_t s_kz;   /* yaw bias gain */
-    int32_t bias_max;              /* |bias| limit, 2^-16 gyro LSB */
-    uint32_t design_tag;
+    int32_t c_dt;   /* rate -> pitch increment over Ts (EST_S_DT) */
+    int32_t c_dv;   /* d(speed sum) -> sin(pitch) (EST_S_ACC) */
+    int32_t c_dr;   /* d(rate) -> sin(pitch) (EST_S_ACC) */
+    int32_t c_ax;   /* acc_x -> sin(pitch) (EST_S_ACC) */
+    int32_t k1;     /* pitch gain (EST_S_K1) */
+    int32_t k2;     /* bias gain (EST_S_K2) */
+    int32_t c_rate; /* corrected rate -> pitch_rate_raw, 2^-10 rad/s (EST_S_RATE) */
+    int32_t c_yaw;  /* corrected yaw gyro -> yaw_rate_raw, 2^-10 rad/s, eq. 3.39 sign (EST_S_YAW) */
+    int32_t c_ye;   /* speed difference -> expected yaw gyro (EST_S_YE) */
+    int32_t kz;     /* yaw bias gain (EST_S_KZ) */
+    int32_t bias_max; /* |bias| limit, 2^-16 gyro LSB */
+    uint32_t design_tag; /* EST_DESIGN_TAG of the matching header */
 } est_config;
 
 typedef struct {

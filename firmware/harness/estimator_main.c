@@ -1,13 +1,14 @@
 /* Host harness for tests/test_estimator.py: runs est_step on binary records from stdin.
  *
- *   stdin:  the est_config as 20 int32 words (twmr.estimator.C_FIELDS order; design_tag as its bits),
+ *   stdin:  the est_config as 12 int32 words (twmr.estimator.C_FIELDS order; design_tag as its bits; the
+ *           shifts are compiled in from estimator_config.h, so a design's header must be on -I),
  *           then records of 16 int32: gyro_x, gyro_y, gyro_z, acc_x, acc_y, acc_z, speed_left,
  *           speed_right, then the state before: theta, bias, bias_z, sum_prev, rate_prev (low word,
  *           high word), primed, saturation_count
  *   stdout: per record 12 int32: pitch_raw, pitch_rate_raw, yaw_rate_raw, then the state after:
  *           theta, bias, bias_z, sum_prev, rate_prev (low, high), primed, saturation_count, saturation_flags
  *   `estimator_main generated` ignores the stdin config and uses the generated EST_CONFIG, and first
- *   writes its 20 words (so the test can compare them with the Python quantiser).
+ *   writes its 12 words and the 8 EST_S_* shifts (so the test can compare them with the Python quantiser).
  * Only the harness uses stdio. */
 #include <stdint.h>
 #include <stdio.h>
@@ -15,29 +16,26 @@
 
 #include "estimator.h"
 
-#define CFG_WORDS 20
+#define CFG_WORDS 12
 #define IN_WORDS 16
 #define OUT_WORDS 12
 
 static int16_t i16(int32_t v) { return (int16_t)v; } /* the driver sends int16 values */
 static uint8_t u8(int32_t v) { return (uint8_t)v; }
+static const int32_t SHIFTS[8] = {EST_S_DT, EST_S_ACC, EST_S_K1, EST_S_K2, EST_S_RATE, EST_S_YAW, EST_S_YE, EST_S_KZ};
 
 static void to_words(const est_config *c, int32_t *w)
 {
-    w[0] = c->c_dt; w[1] = c->s_dt; w[2] = c->c_dv; w[3] = c->c_dr; w[4] = c->c_ax; w[5] = c->s_acc;
-    w[6] = c->k1; w[7] = c->s_k1; w[8] = c->k2; w[9] = c->s_k2; w[10] = c->c_rate; w[11] = c->s_rate;
-    w[12] = c->c_yaw; w[13] = c->s_yaw; w[14] = c->c_ye; w[15] = c->s_ye; w[16] = c->kz; w[17] = c->s_kz;
-    w[18] = c->bias_max;
-    memcpy(&w[19], &c->design_tag, sizeof w[19]);
+    w[0] = c->c_dt; w[1] = c->c_dv; w[2] = c->c_dr; w[3] = c->c_ax; w[4] = c->k1; w[5] = c->k2;
+    w[6] = c->c_rate; w[7] = c->c_yaw; w[8] = c->c_ye; w[9] = c->kz; w[10] = c->bias_max;
+    memcpy(&w[11], &c->design_tag, sizeof w[11]);
 }
 
 static void from_words(const int32_t *w, est_config *c)
 {
-    c->c_dt = w[0]; c->s_dt = u8(w[1]); c->c_dv = w[2]; c->c_dr = w[3]; c->c_ax = w[4]; c->s_acc = u8(w[5]);
-    c->k1 = w[6]; c->s_k1 = u8(w[7]); c->k2 = w[8]; c->s_k2 = u8(w[9]); c->c_rate = w[10]; c->s_rate = u8(w[11]);
-    c->c_yaw = w[12]; c->s_yaw = u8(w[13]); c->c_ye = w[14]; c->s_ye = u8(w[15]); c->kz = w[16];
-    c->s_kz = u8(w[17]); c->bias_max = w[18];
-    memcpy(&c->design_tag, &w[19], sizeof c->design_tag);
+    c->c_dt = w[0]; c->c_dv = w[1]; c->c_dr = w[2]; c->c_ax = w[3]; c->k1 = w[4]; c->k2 = w[5];
+    c->c_rate = w[6]; c->c_yaw = w[7]; c->c_ye = w[8]; c->kz = w[9]; c->bias_max = w[10];
+    memcpy(&c->design_tag, &w[11], sizeof c->design_tag);
 }
 
 int main(int argc, char **argv)
@@ -50,7 +48,7 @@ int main(int argc, char **argv)
     if (generated) {
         cfg = EST_CONFIG;
         to_words(&cfg, cw);
-        if (fwrite(cw, sizeof cw, 1, stdout) != 1) {
+        if (fwrite(cw, sizeof cw, 1, stdout) != 1 || fwrite(SHIFTS, sizeof SHIFTS, 1, stdout) != 1) {
             return 1;
         }
     } else {
