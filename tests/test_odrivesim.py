@@ -132,3 +132,31 @@ def test_encoder_estimates_decode_through_f32q_to_the_sensor_models_counts(
     assert s_pos == s_vel == f32q.Status.OK
     assert abs(counts - angle / ENC_LSB_RAD) <= 0.5 + 1e-3
     assert abs(speed_raw - speed / SPEED_LSB_RADPS) <= 0.5 + 1e-3
+
+
+@pytest.mark.parametrize("raw", [0, 1, -1, 256, -1280, 15360, -15360, 32767, -32767])
+def test_the_firmwares_torque_frames_drive_the_simulated_axes_with_the_wheel_torque(raw: int) -> None:
+    left, right = SimulatedAxis(BUS, "left"), SimulatedAxis(BUS, "right")
+    for ax in (left, right):
+        _enable(ax, 0.0)
+    frames = odrive.torque_frames(BUS, raw, raw)
+    assert [i for i, _ in frames] == [0x00E, 0x02E]
+    for i, d in frames:
+        left.on_frame(i, d, 0.001)
+        right.on_frame(i, d, 0.001)
+    lim = BUS.motor_torque_limit_nm * BUS.gear_ratio  # 15 N*m at the motor x gear 5 = 75 N*m at the wheel
+    want = max(-lim, min(lim, raw / 256))
+    assert left.wheel_torque_nm == pytest.approx(want, rel=1e-7, abs=1e-9)
+    assert right.wheel_torque_nm == pytest.approx(want, rel=1e-7, abs=1e-9)
+    if raw == 0:
+        assert all(d[:4] == bytes(4) for _, d in frames)  # +0.0 on both sides, not -0.0
+
+
+def test_wheel_samples_reject_and_report_nan_inf_denormals_and_range() -> None:
+    good = odrive.wheel_sample(BUS, "right", odrive.EncoderEstimates(odrive.f32_bits(1.0), odrive.f32_bits(-2.0)))
+    assert good.ok and good.enc_raw == -819 and good.speed_raw == -round(-2.0 * 2 * math.pi / 5 / SPEED_LSB_RADPS)
+    for bits, status in ((0x7FC00000, 1), (0xFF800000, 2), (0x00000001, 3), (odrive.f32_bits(1e9), 4)):
+        s = odrive.wheel_sample(BUS, "left", odrive.EncoderEstimates(bits, bits))
+        assert not s.ok and s.pos_status == status
+    with pytest.raises(odrive.ProtocolError):
+        odrive.wheel_sample(BUS, "middle", odrive.EncoderEstimates(0, 0))

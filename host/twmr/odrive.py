@@ -29,7 +29,7 @@ import cantools
 from cantools.database.can import Database
 
 from . import f32q
-from .designfile import DesignFile
+from .designfile import BusConfig, DesignFile
 from .errors import ProtocolError
 
 #: The contract: firmware/can/odrive.dbc in the repository.
@@ -339,3 +339,50 @@ def bus_load(df: DesignFile, *, imu_frame: bool = True) -> float:
 
     frames = sum(frames_per_step(df, imu_frame=imu_frame).values())
     return frames * worst_case_frame_bits(8) / (df.bus.bitrate_bps * df.ts_s)
+
+
+# ------------------------------------------------------ the firmware's conversions (twin side) ----
+def torque_frames(bus: BusConfig, torque_left_raw: int, torque_right_raw: int) -> list[tuple[int, bytes]]:
+    """The two Set_Input_Torque frames the firmware sends for the controller's ``torque_raw`` (left, right).
+
+    Motor torque = direction x wheel torque / gear ratio, as ``f32q.encode(direction * torque_raw,
+    scale)``: the direction is applied to the integer, so a zero torque is +0.0 on both sides.
+    """
+    sc = f32q.bus_scales(bus)
+    return [
+        (frame_id(bus.left_node_id, SET_INPUT_TORQUE),
+         encode_set_input_torque(f32q.encode(bus.direction_left * torque_left_raw, sc.torque))),
+        (frame_id(bus.right_node_id, SET_INPUT_TORQUE),
+         encode_set_input_torque(f32q.encode(bus.direction_right * torque_right_raw, sc.torque))),
+    ]  # fmt: skip
+
+
+class WheelSample(NamedTuple):
+    """One axis' encoder estimates converted to the controller's wheel inputs, with each conversion's status."""
+
+    pos_status: f32q.Status
+    enc_raw: int
+    vel_status: f32q.Status
+    speed_raw: int
+
+    @property
+    def ok(self) -> bool:
+        """Both values valid (the firmware counts and drops the frame otherwise)."""
+        return self.pos_status == f32q.Status.OK and self.vel_status == f32q.Status.OK
+
+
+def wheel_sample(bus: BusConfig, side: str, est: EncoderEstimates) -> WheelSample:
+    """``enc_*_raw`` (4096 counts per wheel turn) and ``speed_*_raw`` (2^-9 rad/s) from one axis' estimates.
+
+    The direction is a sign flip of the float before decoding (exact; ``f32q.decode`` rounds ties away from
+    zero, so it is symmetric).
+    """
+    if side not in ("left", "right"):
+        raise ProtocolError(f"side must be left or right, got {side!r}")
+    sc = f32q.bus_scales(bus)
+    flip = (bus.direction_left if side == "left" else bus.direction_right) < 0
+    pos = f32q.negate(est.pos_bits) if flip else est.pos_bits
+    vel = f32q.negate(est.vel_bits) if flip else est.vel_bits
+    ps, enc = f32q.decode(pos, sc.pos, sc.pos_limit)
+    vs, speed = f32q.decode(vel, sc.vel, sc.vel_limit)
+    return WheelSample(ps, enc, vs, speed)
