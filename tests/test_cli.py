@@ -224,7 +224,8 @@ def test_a_falling_robot_is_one_line_exit_3(argv: list[str], capsys: pytest.Capt
 
 
 def test_a_stalled_solver_is_one_line_exit_3(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["simulate", "case3-matched", "--duration", "1", "--smoothing", "sign"]) == 3
+    argv = ["simulate", "case3-matched", "--duration", "1", "--smoothing", "sign", "--integrator", "adaptive"]
+    assert cli.main(argv) == 3
     _one_error_line(capsys.readouterr().err, contains="solver stalled")
 
 

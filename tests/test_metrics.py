@@ -10,7 +10,7 @@ from scipy import signal
 from scipy.optimize import brentq
 
 from twmr.errors import ParameterError
-from twmr.metrics import evaluate, state_metrics, step_view, stepinfo
+from twmr.metrics import evaluate, reversals_per_s, sliding_metrics, state_metrics, step_view, stepinfo
 from twmr.simulate import SimResult
 
 
@@ -275,6 +275,8 @@ def test_metrics_serialise_with_stable_keys() -> None:
         "control_energy",
         "chattering",
         "sliding_peak_abs",
+        "reversals_per_s",
+        "sliding",
     }
     assert list(d["states"]) == ["tilt", "tilt_rate", "position", "velocity", "yaw", "yaw_rate"]  # type: ignore[call-overload]
     tilt = d["states"]["tilt"]  # type: ignore[index]
@@ -305,3 +307,28 @@ def test_metrics_serialise_with_stable_keys() -> None:
         "yfinal",
         "notes",
     }
+
+
+def test_reversals_per_second_counts_direction_changes_of_the_torque() -> None:
+    t = np.linspace(0.0, 2.0, 201)
+    # A square wave flipping every sample: 200 increments of alternating sign -> 199 reversals in 2 s.
+    u = np.where(np.arange(201) % 2 == 0, 1.0, -1.0)
+    assert reversals_per_s(t, u) == pytest.approx(199 / 2.0)
+    # A monotone ramp never reverses; a flat torque with solver noise below the tolerance neither.
+    assert reversals_per_s(t, t.copy()) == 0.0
+    assert reversals_per_s(t, 1e-9 * np.sin(50 * t)) == 0.0
+    # One sine period has two extrema.
+    assert reversals_per_s(t, np.sin(np.pi * t)) == pytest.approx(2 / 2.0)
+
+
+def test_sliding_metrics_reaching_time_is_the_first_entry_into_the_boundary_layer() -> None:
+    t = np.linspace(0.0, 1.0, 101)
+    s = np.column_stack((0.1 * np.exp(-10 * t), np.zeros_like(t)))
+    m = sliding_metrics(t, s, 0.005)
+    # 0.1 exp(-10 t) <= 0.005 first at t >= ln(20)/10 = 0.2996 -> sample 0.30.
+    assert m.reaching_time_s == pytest.approx(0.30)
+    assert m.initial_abs == pytest.approx(0.1)
+    assert m.max_abs_after_reaching == pytest.approx(0.1 * np.exp(-3.0))
+    never = sliding_metrics(t, np.ones((101, 2)), 0.005)
+    assert never.reaching_time_s is None and never.max_abs_after_reaching is None
+    assert sliding_metrics(t, np.zeros((101, 2)), 0.005).reaching_time_s == 0.0

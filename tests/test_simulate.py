@@ -14,9 +14,16 @@ from twmr.comparison import compare
 from twmr.design import EtaBelowBoundWarning, design
 from twmr.disturbances import Disturbances
 from twmr.errors import SimulationDiverged
+from twmr.metrics import evaluate
 from twmr.model import INPUT_NAMES, STATE_NAMES, plant
 from twmr.scenarios import SCENARIOS, scenario
-from twmr.simulate import ContinuousController, SimResult, simulate
+from twmr.simulate import (
+    ContinuousController,
+    SimResult,
+    scenario_bounds,
+    simulate,
+    warn_if_eta_below_scenario_bound,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -96,10 +103,100 @@ def test_a_falling_robot_is_reported_with_the_time_it_fell() -> None:
         simulate(d, scenario("case1-tilt-large"))
 
 
-def test_the_discontinuous_sign_law_stalls_the_solver_with_a_clear_error_instead_of_hanging() -> None:
+def test_the_discontinuous_sign_law_stalls_the_adaptive_solver_with_a_clear_error_instead_of_hanging() -> None:
     d = design(plant("thesis-eq-5.1"), smoothing="sign")
-    with pytest.raises(SimulationDiverged, match=r"solver stalled at t = .*'sign' smoothing"):
-        simulate(d, replace(scenario("case3-matched"), duration_s=1.0))
+    with pytest.raises(SimulationDiverged, match=r"solver stalled at t = .*'sign' smoothing.*method='fixed'"):
+        simulate(d, replace(scenario("case3-matched"), duration_s=1.0), method="adaptive")
+
+
+def _short(name: str, duration_s: float = 2.0):  # type: ignore[no-untyped-def]
+    return replace(scenario(name), duration_s=duration_s)
+
+
+def test_the_sign_law_runs_on_the_fixed_step_path_and_chatters_at_the_step_rate() -> None:
+    scen = _short("case3-matched")
+    sign = evaluate(simulate(design(plant("thesis-eq-5.1"), smoothing="sign"), scen))
+    relay = evaluate(simulate(design(plant("thesis-eq-5.1"), smoothing="relay"), scen, method="fixed"))
+    # The ideal switch flips at up to 1 / (2 x 0.2 ms) per direction; the relay hardly ever reverses.
+    assert sign.reversals_per_s > 1000
+    assert relay.reversals_per_s < 5
+    assert sign.chattering > 100 * relay.chattering
+
+
+def test_a_sampled_sign_law_chatters_at_most_once_per_sample() -> None:
+    hold = 0.005
+    r = simulate(design(plant("thesis-eq-5.1"), smoothing="sign"), _short("case3-matched"), hold_s=hold)
+    m = evaluate(r)
+    assert 0.5 / hold < m.reversals_per_s <= 1 / hold + 1e-9
+    # The torque is piecewise constant over each 5 ms sample.
+    assert r.u_fine is not None
+    per = round(hold / 2e-4)
+    blocks = r.u_fine[: per * (len(r.u_fine) // per)].reshape(-1, per, 2)
+    np.testing.assert_array_equal(blocks, np.repeat(blocks[:, :1], per, axis=1))
+
+
+def test_fixed_step_relay_run_matches_the_adaptive_solver() -> None:
+    d = design(plant("thesis-eq-5.1"))
+    a = simulate(d, scenario("case3-matched"))
+    f = simulate(d, scenario("case3-matched"), method="fixed")
+    np.testing.assert_allclose(f.x, a.x, atol=2e-3)
+
+
+def test_conventional_smc_has_a_reaching_phase_that_oismc_does_not() -> None:
+    cmp = compare(scenario("case3-matched"), plant("thesis-eq-5.1"), ["oismc", "smc", "lqr"])
+    m = {r.name: r.metrics for r in cmp.runs}
+    smc, oismc = m["smc"].sliding, m["oismc"].sliding
+    assert smc is not None and oismc is not None and m["lqr"].sliding is None
+    assert oismc.initial_abs == 0.0 and oismc.reaching_time_s == 0.0
+    assert smc.initial_abs > 10 * smc.boundary_layer
+    assert 0.1 < smc.reaching_time_s < 1.0  # type: ignore[operator]
+    # Once reached, the boundary layer holds.
+    assert smc.max_abs_after_reaching is not None and smc.max_abs_after_reaching <= 1.05 * smc.boundary_layer
+
+
+def test_smc_surface_is_the_kernel_of_the_lqr_gain_normalised_to_gb_identity() -> None:
+    d = design(plant("thesis-eq-5.1"), surface="state")
+    np.testing.assert_allclose(d.g @ d.plant.b, np.eye(2), atol=1e-12)
+    # Same kernel as K: G = M K for an invertible M.
+    m = d.g @ np.linalg.pinv(d.k)
+    np.testing.assert_allclose(m @ d.k, d.g, atol=1e-9)
+    # On s = 0 the equivalent control leaves stable reduced dynamics (four stable, two zero eigenvalues).
+    a_eq = (np.eye(6) - d.plant.b @ d.gb_inv @ d.g) @ d.plant.a
+    ev = np.sort(np.linalg.eigvals(a_eq).real)
+    assert np.all(ev[:4] < -1.0) and np.allclose(ev[4:], 0.0, atol=1e-9)
+    assert d.law == "smc"
+
+
+def test_smc_law_is_eq_4_6_with_the_proportional_term() -> None:
+    d = design(plant("thesis-eq-5.1"), surface="state")
+    scen = scenario("case3-matched")
+    ctrl = ContinuousController(d, scen)
+    x = np.array([0.1, -0.2, 0.3, 0.1, -0.1, 0.05])
+    u, _, s = ctrl.control(0.0, x, np.zeros(2))
+    np.testing.assert_allclose(s, d.g @ x)
+    phi = s / (np.linalg.norm(s) + d.delta)
+    expected = -d.gb_inv @ (d.g @ d.plant.a @ x + d.eta * phi + d.k_s * s)
+    np.testing.assert_allclose(u, expected, atol=1e-12)
+
+
+def test_case4_disturbance_is_above_its_own_eq_4_45_bound_and_warns() -> None:
+    d = design(plant("thesis-eq-5.1"), nominal="place")
+    b = scenario_bounds(scenario("case4-place"))
+    assert b is not None and b.matched == pytest.approx(0.3, rel=1e-6) and b.unmatched == 0.0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bound = warn_if_eta_below_scenario_bound(d, scenario("case4-place"))
+    assert bound == pytest.approx(0.4, rel=1e-6)
+    assert any(issubclass(w.category, EtaBelowBoundWarning) and "case4-place" in str(w.message) for w in caught)
+
+
+def test_case3_matched_disturbance_is_within_its_bound_and_does_not_warn() -> None:
+    d = design(plant("thesis-eq-5.1"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EtaBelowBoundWarning)
+        bound = warn_if_eta_below_scenario_bound(d, scenario("case3-matched"))
+    assert bound == pytest.approx(0.15, rel=1e-6)
+    assert scenario_bounds(scenario("case1-rates")) is None
 
 
 def test_torque_limit_saturates_the_applied_torque() -> None:

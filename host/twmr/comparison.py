@@ -23,6 +23,7 @@ from .simulate import SimResult, simulate
 #: Controllers a comparison can run: OISMC over a nominal law, or a nominal law alone.
 CONTROLLERS: dict[str, str] = {
     "oismc": "optimal integral sliding mode control, eq. 4.37, over the nominal state feedback",
+    "smc": "conventional SMC, eq. 4.6-4.8, on the state surface s = (KB)^-1 K (x - x_ref) (reaching phase)",
     "lqr": "LQR state feedback alone (eq. 5.3 weights unless --q/--r)",
     "place": "pole-placement state feedback alone (case 4 poles)",
 }
@@ -78,6 +79,8 @@ def controller_design(
     kw = dict(design_kwargs or {})
     if controller == "oismc":
         return design(pl, nominal=nominal, sliding=True, **kw)  # type: ignore[arg-type]
+    if controller == "smc":
+        return design(pl, nominal=nominal, sliding=True, surface="state", **kw)  # type: ignore[arg-type]
     # A nominal law alone: the sliding settings are irrelevant, so no eta warning either.
     return design(pl, nominal=controller, sliding=False, **kw)  # type: ignore[arg-type]
 
@@ -90,14 +93,15 @@ def compare(
     nominal: str | None = None,
     design_kwargs: dict[str, Any] | None = None,
     dt_out_s: float = 0.01,
+    sim_kwargs: dict[str, Any] | None = None,
 ) -> Comparison:
     """Design, simulate and evaluate each of ``controllers`` on ``scen`` (OISMC over ``nominal``,
-    default the scenario's)."""
+    default the scenario's); ``sim_kwargs`` go to ``twmr.simulate.simulate`` (integrator, step, hold)."""
     nom = nominal or scen.nominal
     runs = []
     for c in dict.fromkeys(controllers):
         d = controller_design(pl, c, nom, design_kwargs)
-        r = simulate(d, scen, dt_out_s=dt_out_s)
+        r = simulate(d, scen, dt_out_s=dt_out_s, **(sim_kwargs or {}))
         runs.append(Run(c, d, r, evaluate(r)))
     return Comparison(scen, pl, tuple(runs))
 
@@ -138,20 +142,29 @@ def text_tables(cmp: Comparison) -> str:
             else:
                 notes.extend(f"{name} {state}: {n}" for n in sm.step.notes)
         lines.append("")
-    eff = ("Control energy", "Chattering TV(u)", "max|C_L|", "max|C_R|", "max|s|")
+    eff = ("Control energy", "Chattering TV(u)", "reversals/s", "max|C_L|", "max|C_R|", "reach (s)", "max|s| after")
     ew = [max(len(h), 9) for h in eff]
-    lines.append("Effort: energy = integral(C_L^2 + C_R^2) dt (N^2 m^2 s), chattering = total variation of u (N m)")
+    lines.append(
+        "Effort and sliding: energy = integral(C_L^2 + C_R^2) dt (N^2 m^2 s), chattering = total variation of u "
+        "(N m) and torque reversals per second (larger wheel); reach = first time |s| <= delta, "
+        "max|s| after = largest |s| from then on"
+    )
     lines.append("  ".join([f"{'Methods':<{w0}}", *(f"{h:>{w}}" for h, w in zip(eff, ew, strict=True))]))
     for run, name in zip(cmp.runs, names, strict=True):
         m = run.metrics
+        sl = m.sliding
         vals = (
             m.control_energy,
             m.chattering,
+            m.reversals_per_s,
             m.inputs["torque_left"].peak_abs,
             m.inputs["torque_right"].peak_abs,
-            m.sliding_peak_abs,
+            None if sl is None else sl.reaching_time_s,
+            None if sl is None else sl.max_abs_after_reaching,
         )
-        lines.append("  ".join([f"{name:<{w0}}", *(f"{v:>{w}.4f}" for v, w in zip(vals, ew, strict=True))]))
+        lines.append("  ".join([f"{name:<{w0}}", *(f"{_fmt(v):>{w}}" for v, w in zip(vals, ew, strict=True))]))
+        if sl is not None and sl.reaching_time_s is None:
+            notes.append(f"{name}: |s| never entered the boundary layer |s| <= {sl.boundary_layer:g}")
     lines.append("")
     lines.append("times in s, overshoot and undershoot in % of the step, peak in the state's unit; '-' = undefined")
     lines.append(STEP_CONVERSION)
@@ -172,8 +185,9 @@ def header(cmp: Comparison) -> str:
     for run in cmp.runs:
         d = run.design
         if d.sliding:
+            surf = "integral surface eq. 4.33" if d.surface == "integral" else "state surface s = (KB)^-1 K (x - x_ref)"
             out.append(
-                f"{run.name.upper()}: nominal {d.nominal}, eta {d.eta:g} (eq. 4.45 bound {d.eta_bound:.4g}), "
+                f"{run.name.upper()}: {surf}, nominal {d.nominal}, eta {d.eta:g} (eq. 4.45 bound {d.eta_bound:.4g}), "
                 f"k {d.k_s:g}, delta {d.delta:g}, smoothing {d.smoothing}"
                 + ("" if d.torque_limit_nm is None else f", torque limit {d.torque_limit_nm:g} N*m")
             )

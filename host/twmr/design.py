@@ -1,4 +1,4 @@
-"""Continuous-time controller design: LQR (eq. 4.22-4.25), pole placement, OISMC (eq. 4.33-4.45).
+"""Continuous-time controller design: LQR (eq. 4.22-4.25), pole placement, OISMC (eq. 4.33-4.45), SMC (eq. 4.6-4.8).
 
 The OISMC law (eq. 4.37) is ``u = u_e + u_s`` with the nominal
 ``u_e = -K (x - x_ref)`` and the discontinuous part
@@ -6,6 +6,21 @@ The OISMC law (eq. 4.37) is ``u = u_e + u_s`` with the nominal
 (eq. 4.33) ``s = G (x - x(0)) - G * integral(A x + B u_e)``, ``G = pinv(B)``
 (eq. 4.34), so ``s(0) = 0`` and there is no reaching phase. ``phi`` is the
 smoothing of section 4.1.3 (see ``smooth``). ``|s|`` is the Euclidean norm.
+
+Conventional SMC (``surface="state"``, section 4.1.1) is the baseline the
+thesis argues against but never simulates. Its surface is the plain state
+surface of eq. 4.2b, ``s = G (x - x_ref)``, without the integral term, so
+``s(0) = G (x(0) - x_ref) != 0`` and the state first has to *reach* it. ``G``
+follows the same LQR idea as the OISMC: the surface is the kernel of the
+nominal gain, ``G = (K B)^-1 K`` (normalised so that ``G B = I`` like the
+OISMC's ``pinv(B) B``, which keeps eta, k and delta in the same units). On
+``s = 0`` the equivalent control of eq. 4.7b leaves the reduced dynamics
+``(I - B (G B)^-1 G) A``, whose four non-zero eigenvalues are stable for the
+eq. 5.3 LQR (-7.56, -2.38 +- 2.43i, -2.00 on the eq. 5.1 plant). The law is
+eq. 4.6, ``u = -(G B)^-1 [G A x + eta phi(s)]`` (eq. 4.8 per input), plus
+the same proportional term ``k s`` the OISMC uses (eq. 4.37), so that the
+two controllers differ only in their surface: ``k = 0`` would be eq. 4.6
+literally, with the slower reaching ``|s(0)| / eta``.
 """
 
 from __future__ import annotations
@@ -28,6 +43,7 @@ THESIS_R = (2.0, 2.0)
 THESIS_CASE4_POLES = (-6.0, -4.5, complex(-1.5, 0.25), complex(-1.5, -0.25), complex(-3, 0.5), complex(-3, -0.5))
 
 Smoothing = Literal["sign", "relay", "saturation", "tanh"]
+Surface = Literal["integral", "state"]
 SMOOTHINGS: dict[str, str] = {
     "sign": "s/|s| (pure unit vector, chatters)",
     "relay": "s/(|s| + delta), eq. 4.37 (the thesis' choice)",
@@ -108,6 +124,14 @@ class OismcDesign:
     torque_limit_nm: float | None = None
     eta_bound: float = 0.0
     bounds: DisturbanceBounds = field(default_factory=DisturbanceBounds)
+    surface: Surface = "integral"
+
+    @property
+    def law(self) -> str:
+        """``"oismc"`` (integral surface), ``"smc"`` (state surface) or the nominal law's name."""
+        if not self.sliding:
+            return self.nominal
+        return "oismc" if self.surface == "integral" else "smc"
 
     @property
     def gb_inv(self) -> FloatArray:
@@ -121,7 +145,7 @@ class OismcDesign:
     def to_dict(self) -> dict[str, object]:
         """JSON-friendly controller settings."""
         return {
-            "law": "oismc" if self.sliding else self.nominal,
+            "law": self.law,
             "nominal": self.nominal,
             "K": self.k.tolist(),
             "G": self.g.tolist(),
@@ -164,6 +188,7 @@ def design(
     sliding: bool = True,
     bounds: DisturbanceBounds | None = None,
     torque_limit_nm: float | None = None,
+    surface: Surface = "integral",
 ) -> OismcDesign:
     """Design the thesis controller for ``plant``.
 
@@ -181,6 +206,8 @@ def design(
     sliding : False gives the nominal state feedback alone (the LQR baseline).
     bounds : declared disturbance bounds for eq. 4.45 (thesis values by default).
     torque_limit_nm : actuator saturation |u_i| <= limit, or None for none.
+    surface : ``"integral"`` (eq. 4.33, the OISMC) or ``"state"`` (eq. 4.2b with
+        ``G = (K B)^-1 K``, the conventional SMC of eq. 4.6-4.8; see the module docstring).
 
     Returns
     -------
@@ -202,7 +229,12 @@ def design(
         k = place_gain(plant.a, plant.b, poles)
     else:
         raise UsageError(f"unknown nominal controller {nominal!r}; known: lqr, place")
-    g: FloatArray = np.asarray(np.linalg.pinv(plant.b), dtype=np.float64)
+    if surface == "integral":
+        g: FloatArray = np.asarray(np.linalg.pinv(plant.b), dtype=np.float64)
+    elif surface == "state":
+        g = np.asarray(np.linalg.solve(k @ plant.b, k), dtype=np.float64)
+    else:
+        raise UsageError(f"unknown sliding surface {surface!r}; known: integral, state")
     bound = eta_lower_bound(g, plant.b, b_)
     if eta is None:
         eta = bound
@@ -226,4 +258,5 @@ def design(
         torque_limit_nm=torque_limit_nm,
         eta_bound=bound,
         bounds=b_,
+        surface=surface,
     )

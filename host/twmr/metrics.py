@@ -36,6 +36,18 @@ A state that starts at its reference (``A`` = 0, e.g. the rates in case 3)
 has no step: its stepinfo is ``None`` with the reason, while its IAE, ISE
 and ITAE are still computed.
 
+Sliding-mode and chattering metrics (``sliding_metrics``, ``InputMetrics``)
+make the thesis' three claims testable: the *reaching time* is the first
+output sample with ``|s| <= delta`` (inside the boundary layer of the
+smoothing; 0 when s(0) = 0, as the integral surface guarantees), the
+*max |s| after reaching* shows whether the state stays on the surface, and
+chattering is measured per torque as its total variation and as the number
+of *reversals per second*: sign changes of the sample-to-sample torque
+increment (local extrema of u), counting only increments above
+``REVERSAL_TOL_NM`` so that solver noise on a flat torque is not counted.
+Both are resolved at the output grid step, so they are lower bounds of the
+true switching of a chattering law.
+
 Integral indices use the trapezoidal rule on the output grid, as the
 thesis' ``intg`` of Appendix A2 does, on the regulation error
 ``e(t) = x(t) - x_ref(t)`` (Appendix A2's ``e1 = |yr1 - x1|`` is exactly
@@ -58,6 +70,8 @@ from .simulate import SimResult
 SETTLING_THRESHOLD = 0.02
 #: MATLAB's default RiseTimeLimits (10 % to 90 %).
 RISE_LIMITS = (0.1, 0.9)
+#: Torque increments below this (N m) do not count as a direction in the reversal count.
+REVERSAL_TOL_NM = 1e-6
 #: |ref - x(t0)| at or below this (times max(1, |ref|)) counts as "starts at its reference".
 _NO_STEP_RTOL = 1e-9
 
@@ -315,20 +329,70 @@ class InputMetrics:
     """Effort metrics of one wheel torque.
 
     ``energy`` = integral u^2 dt (N^2 m^2 s, trapezoidal); ``total_variation``
-    = sum |u[k+1] - u[k]| over the output grid (N m), our chattering measure:
+    = sum |u[k+1] - u[k]| over the output grid, or over every integrator step of a
+    fixed-step run (N m), our chattering measure:
     a smooth torque varies little, a chattering one piles up variation (a
     lower bound of the true variation, resolved at the grid step);
-    ``peak_abs`` = max |u| (N m).
+    ``peak_abs`` = max |u| (N m); ``reversals_per_s`` = sign changes of the
+    torque increment per second of run (see the module docstring).
     """
 
     input: str
     energy: float
     total_variation: float
     peak_abs: float
+    reversals_per_s: float = 0.0
 
     def to_dict(self) -> dict[str, object]:
         """JSON-friendly dict with stable keys."""
         return asdict(self)
+
+
+def reversals_per_s(t: FloatArray, u: FloatArray, tol: float = REVERSAL_TOL_NM) -> float:
+    """Sign changes of the increments of ``u`` (those with |du| > ``tol``) per second of ``t``."""
+    du = np.diff(np.asarray(u, dtype=float))
+    signs = np.sign(du[np.abs(du) > tol])
+    flips = int(np.count_nonzero(signs[1:] != signs[:-1])) if signs.size > 1 else 0
+    span = float(t[-1] - t[0])
+    return flips / span if span > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class SlidingMetrics:
+    """Reaching phase of a sliding-mode run.
+
+    ``boundary_layer`` = delta; ``initial_abs`` = |s(0)|; ``reaching_time_s`` = first
+    sample time with |s| <= delta (``None``: never reached); ``max_abs_after_reaching``
+    = max |s| from then on (``None`` if never reached); ``peak_abs`` = max |s| over the run.
+    """
+
+    boundary_layer: float
+    initial_abs: float
+    reaching_time_s: float | None
+    max_abs_after_reaching: float | None
+    peak_abs: float
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-friendly dict with stable keys."""
+        return asdict(self)
+
+
+def sliding_metrics(t: FloatArray, s: FloatArray, boundary_layer: float) -> SlidingMetrics:
+    """Reaching time and |s| after reaching of the sliding variables ``s`` (N x m) over ``t``."""
+    norm = np.linalg.norm(np.asarray(s, dtype=float).reshape(len(t), -1), axis=1)
+    inside = np.nonzero(norm <= boundary_layer)[0]
+    if inside.size == 0:
+        reach, after = None, None
+    else:
+        i = int(inside[0])
+        reach, after = float(t[i] - t[0]), float(norm[i:].max())
+    return SlidingMetrics(
+        boundary_layer=float(boundary_layer),
+        initial_abs=float(norm[0]),
+        reaching_time_s=reach,
+        max_abs_after_reaching=after,
+        peak_abs=float(norm.max()),
+    )
 
 
 @dataclass(frozen=True)
@@ -345,6 +409,8 @@ class ControllerMetrics:
     control_energy: float
     chattering: float
     sliding_peak_abs: float
+    sliding: SlidingMetrics | None = None
+    reversals_per_s: float = 0.0
 
     def to_dict(self) -> dict[str, object]:
         """JSON-friendly dict with stable keys (states and inputs keyed by name, in model order)."""
@@ -359,6 +425,8 @@ class ControllerMetrics:
             "control_energy": self.control_energy,
             "chattering": self.chattering,
             "sliding_peak_abs": self.sliding_peak_abs,
+            "reversals_per_s": self.reversals_per_s,
+            "sliding": None if self.sliding is None else self.sliding.to_dict(),
         }
 
 
@@ -401,13 +469,17 @@ def evaluate(result: SimResult) -> ControllerMetrics:
         for i, name in enumerate(STATE_NAMES)
     }
     inputs = {}
+    fine = result.u_fine is not None and result.t_fine is not None and len(result.u_fine) > 1
     for j, name in enumerate(INPUT_NAMES):
         u = result.u[:, j]
+        # Chattering at the integrator step when the run has it (fixed-step), else at the output grid.
+        tc, uc = (result.t_fine, result.u_fine[:, j]) if fine else (t, u)  # type: ignore[index]
         inputs[name] = InputMetrics(
             input=name,
-            energy=_trapz(u * u, t),
-            total_variation=float(np.sum(np.abs(np.diff(u)))),
-            peak_abs=float(np.max(np.abs(u))),
+            energy=_trapz(uc * uc, tc),  # type: ignore[arg-type]
+            total_variation=float(np.sum(np.abs(np.diff(uc)))),
+            peak_abs=float(np.max(np.abs(uc))),
+            reversals_per_s=reversals_per_s(tc, uc),  # type: ignore[arg-type]
         )
     return ControllerMetrics(
         scenario=result.scenario,
@@ -420,4 +492,6 @@ def evaluate(result: SimResult) -> ControllerMetrics:
         control_energy=sum(m.energy for m in inputs.values()),
         chattering=sum(m.total_variation for m in inputs.values()),
         sliding_peak_abs=float(np.max(np.abs(result.s))),
+        sliding=None if result.boundary_layer is None else sliding_metrics(t, result.s, result.boundary_layer),
+        reversals_per_s=max(m.reversals_per_s for m in inputs.values()),
     )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
@@ -17,6 +18,9 @@ from .errors import UsageError
 from .model import STATE_NAMES, STATE_UNITS
 from .simulate import SimResult
 
+if TYPE_CHECKING:
+    from .comparison import Comparison
+
 #: File suffixes ``save`` accepts.
 FORMATS = (".png", ".pdf", ".svg")
 #: The three outputs the thesis plots and tabulates: (state index, title, thesis figure).
@@ -24,6 +28,12 @@ THESIS_OUTPUTS = (
     (0, "tilt angle x1", "Figure 5.24"),
     (2, "position x3", "Figure 5.25"),
     (4, "yaw angle x5", "Figure 5.26"),
+)
+#: The rates (Figures 5.7-5.10, 5.15): (state index, title).
+RATE_OUTPUTS = (
+    (1, "tilt rate x2 (Figures 5.7, 5.10, 5.15)"),
+    (3, "velocity x4 (Figures 5.8, 5.10, 5.15)"),
+    (5, "yaw rate x6 (Figures 5.9, 5.10, 5.15)"),
 )
 _COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
@@ -67,25 +77,28 @@ def _sliding_panel(ax: Axes, results: Sequence[SimResult]) -> None:
         ax.legend(loc="best", fontsize="small")
     else:
         ax.text(0.5, 0.5, "no sliding variable (state feedback only)", ha="center", va="center", transform=ax.transAxes)
-    ax.set_title("sliding variables s = G(x - x(0)) - zeta (eq. 4.33)")
+    ax.set_title("sliding variables s (OISMC: eq. 4.33; SMC: G (x - x_ref))")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("s")
     ax.grid(True, alpha=0.3)
 
 
 def comparison_figure(results: Sequence[SimResult], title: str | None = None) -> Figure:
-    """Tilt, position and yaw of every run overlaid (Figures 5.24-5.26), then torques and sliding variables.
+    """Tilt, position and yaw of every run overlaid (Figures 5.24-5.26), their rates (Figures 5.7-5.10,
+    5.15), then torques and sliding variables.
 
     All ``results`` should share scenario and plant (the title names the first one's).
     """
     if not results:
         raise UsageError("nothing to plot: no simulation results")
-    fig = Figure(figsize=(15, 8.5), layout="constrained")
-    grid = fig.add_gridspec(2, 6)
+    fig = Figure(figsize=(15, 12), layout="constrained")
+    grid = fig.add_gridspec(3, 6)
     for k, (index, name, figure) in enumerate(THESIS_OUTPUTS):
         _state_panel(fig.add_subplot(grid[0, 2 * k : 2 * k + 2]), results, index, f"{name} ({figure})")
-    _torque_panel(fig.add_subplot(grid[1, 0:3]), results)
-    _sliding_panel(fig.add_subplot(grid[1, 3:6]), results)
+    for k, (index, name) in enumerate(RATE_OUTPUTS):
+        _state_panel(fig.add_subplot(grid[1, 2 * k : 2 * k + 2]), results, index, name)
+    _torque_panel(fig.add_subplot(grid[2, 0:3]), results)
+    _sliding_panel(fig.add_subplot(grid[2, 3:6]), results)
     first = results[0]
     fig.suptitle(title or f"{first.scenario} on plant preset {first.plant}")
     return fig
@@ -107,3 +120,38 @@ def save(fig: Figure, path: Path) -> Path:
 def save_comparison(results: Sequence[SimResult], path: Path, title: str | None = None) -> Path:
     """``comparison_figure`` written to ``path``."""
     return save(comparison_figure(results, title), path)
+
+
+def _x0_label(x0: Sequence[float]) -> str:
+    return "x(0) = (" + ", ".join(f"{v:g}" for v in x0) + ")"
+
+
+def initial_states_figure(cmps: Sequence[Comparison], title: str | None = None) -> Figure:
+    """Several initial states on one axes (Figures 5.11-5.13, 5.18): one row per controller,
+    columns tilt, position, yaw, one line per comparison (each a different x(0))."""
+    if not cmps or not cmps[0].runs:
+        raise UsageError("nothing to plot: no simulation results")
+    names = [r.name for r in cmps[0].runs]
+    fig = Figure(figsize=(15, 3.6 * len(names) + 0.6), layout="constrained")
+    grid = fig.add_gridspec(len(names), 3)
+    for row, name in enumerate(names):
+        for col, (index, label, _) in enumerate(THESIS_OUTPUTS):
+            ax = fig.add_subplot(grid[row, col])
+            for c, cmp in zip(_COLOURS, cmps, strict=False):
+                run = next(r for r in cmp.runs if r.name == name)
+                ax.plot(run.result.t, run.result.x[:, index], color=c, label=_x0_label(cmp.scenario.x0))
+            ref = cmps[0].runs[0].result
+            ax.plot(ref.t, ref.x_ref[:, index], color="0.4", linestyle="--", linewidth=1.0, label="reference")
+            ax.set_title(f"{name.upper()}: {label}")
+            ax.set_xlabel("t (s)")
+            ax.set_ylabel(f"{STATE_NAMES[index]} ({STATE_UNITS[index]})")
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc="best", fontsize="x-small")
+    first = cmps[0]
+    fig.suptitle(title or f"{first.scenario.name} on plant preset {first.plant.name}: several initial states")
+    return fig
+
+
+def save_initial_states(cmps: Sequence[Comparison], path: Path, title: str | None = None) -> Path:
+    """``initial_states_figure`` written to ``path``."""
+    return save(initial_states_figure(cmps, title), path)

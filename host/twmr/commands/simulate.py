@@ -10,15 +10,23 @@ from pathlib import Path
 from ..comparison import CONTROLLERS, Comparison, compare, header, text_tables, to_json, with_overrides
 from ..errors import UsageError
 from ..scenarios import SCENARIOS, scenario
+from ..simulate import FIXED_STEP_S, warn_if_eta_below_scenario_bound
 from ._common import add_design_options, add_plant_options, build_plant, design_kwargs, parse_float, parse_vector
 
 _DESCRIPTION = """\
 Simulate a named scenario (see 'twmr scenarios') in closed loop with each
 controller (scipy solve_ivp, the sliding-surface integral in the ODE state,
-output every --dt s), then print per controller the thesis metrics in the
+output every --dt s; fixed-step RK4 with --integrator fixed, which
+--smoothing sign selects because the ideal switch stalls an adaptive
+solver; --sample S holds the control for S seconds, as a sampled
+controller does), then print per controller the thesis metrics in the
 layout of Tables 5.2-5.4: rise time, settling time, overshoot, transient
 time, peak time, peak, undershoot and IAE for tilt, position and yaw, plus
-control energy and chattering.
+control energy, chattering (torque total variation, reversals per second)
+and the reaching phase (first time |s| <= delta, max |s| after). 'smc' is
+the conventional sliding mode controller of eq. 4.6-4.8 the thesis argues
+against (see docs/thesis-check.md); compare it with 'oismc' to see the
+reaching phase the integral surface removes.
 
 Metrics follow MATLAB stepinfo (2 % settling band, 10-90 % rise time) on the
 step view of thesis Appendix A2: each regulation response x(t) from x(0)
@@ -35,7 +43,9 @@ controllers:
 
 files:
   --plot FILE.png  one figure: tilt, position, yaw of every controller overlaid (like Figures
-                   5.24-5.26), wheel torques and sliding variables (.png, .pdf or .svg)
+                   5.24-5.26), their rates (Figs 5.7-5.10, 5.15), wheel torques and sliding
+                   variables (.png, .pdf or .svg). With --x0 given several times, one figure
+                   of every initial state overlaid per controller (Figs 5.11-5.13, 5.18)
   --csv FILE.csv   tidy CSV (one row per sample: t, 6 states, 2 torques, s1, s2, references).
                    With one controller it is FILE.csv itself; with several, one file each,
                    named FILE-<controller>.csv (e.g. out/run-oismc.csv, out/run-lqr.csv)
@@ -44,6 +54,9 @@ examples:
   twmr simulate case3-matched --plant thesis-eq-5.1 --controller oismc lqr
   twmr simulate case3-matched --plant table-5.1 --json --plot out/case3.png --csv out/case3.csv
   twmr simulate case1-tilt-large --torque-limit 5      # the robot falls: exit 3
+  twmr simulate case3-matched --controller oismc smc lqr --json   # reaching time, chattering
+  twmr simulate case3-matched --controller oismc smc --smoothing sign --sample 0.005
+  twmr simulate case2-matched --x0=0.3,0,0.5,0,-0.2,0 --x0=-0.3,0,-1,0,0.5,0 --plot out/fig5-18.png
 exit codes: 0 ok, 2 bad input, 3 the simulated robot fell (|tilt| > pi/2) or the solver failed
 """
 )
@@ -71,12 +84,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", default=None, metavar="S", help="simulated time in s (default: the scenario's)")
     p.add_argument(
         "--x0",
+        action="append",
         default=None,
         metavar="X1,...,X6",
         help="initial state tilt,tilt_rate,position,velocity,yaw,yaw_rate (rad, rad/s, m, m/s, rad, rad/s) "
-        "instead of the scenario's",
+        "instead of the scenario's; repeat it to overlay several initial states in --plot (tables and "
+        "--json then describe the first)",
     )
     p.add_argument("--dt", default="0.01", metavar="S", help="output grid step in s (default %(default)s)")
+    p.add_argument(
+        "--integrator",
+        choices=("auto", "adaptive", "fixed"),
+        default="auto",
+        help="adaptive solve_ivp or fixed-step RK4; auto = fixed for --smoothing sign or --sample, else adaptive",
+    )
+    p.add_argument(
+        "--step",
+        default=None,
+        metavar="S",
+        help="fixed RK4 step in s (default 0.0002, at most --dt)",
+    )
+    p.add_argument(
+        "--sample",
+        default=None,
+        metavar="S",
+        help="hold the control for S seconds (zero-order hold, a sampled controller; fixed-step only)",
+    )
     add_design_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="write the overlay figure (see below)")
@@ -118,15 +151,39 @@ def _write_csvs(cmp: Comparison, path: Path) -> list[str]:
     return written
 
 
+def _sim_kwargs(args: argparse.Namespace, dt: float) -> dict[str, object]:
+    """Integrator keywords of ``twmr.simulate.simulate`` from --integrator, --step, --sample."""
+    out: dict[str, object] = {}
+    if args.integrator != "auto":
+        out["method"] = args.integrator
+    step = min(FIXED_STEP_S, dt)
+    if args.step is not None:
+        step = parse_float("--step", args.step, positive=True)
+        if step > dt:
+            raise UsageError(f"--step {step:g} s is larger than the output grid --dt {dt:g} s")
+    out["step_s"] = step
+    if args.sample is not None:
+        if args.integrator == "adaptive":
+            raise UsageError("--sample holds the control between samples: it needs --integrator fixed (or auto)")
+        hold = parse_float("--sample", args.sample, positive=True)
+        if hold < step:
+            raise UsageError(f"--sample {args.sample} s is shorter than the integrator step {step:g} s")
+        out["hold_s"] = hold
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     scen = scenario(args.scenario)
     duration = None if args.duration is None else parse_float("--duration", args.duration, positive=True)
     if duration is not None and duration > 3600:
         raise UsageError(f"--duration {duration:g} s is more than an hour; split the run")
-    x0 = None if args.x0 is None else parse_vector("--x0", args.x0, 6)
-    if x0 is not None and abs(x0[0]) >= math.pi / 2:
-        raise UsageError(f"--x0: initial tilt {x0[0]:g} rad is beyond pi/2: the robot starts fallen")
+    x0s = [parse_vector("--x0", text, 6) for text in args.x0 or []]
+    for v in x0s:
+        if abs(v[0]) >= math.pi / 2:
+            raise UsageError(f"--x0: initial tilt {v[0]:g} rad is beyond pi/2: the robot starts fallen")
+    x0 = x0s[0] if x0s else None
     dt = parse_float("--dt", args.dt, positive=True)
+    sim_kwargs = _sim_kwargs(args, dt)
     scen = with_overrides(scen, duration_s=duration, x0=x0)
     if dt > scen.duration_s / 2:
         raise UsageError(f"--dt {dt:g} s is too coarse for a {scen.duration_s:g} s run")
@@ -140,12 +197,29 @@ def run(args: argparse.Namespace) -> int:
         _check_output_folder("--csv", csv)
     pl = build_plant(args)
     kwargs = design_kwargs(args)
-    cmp = compare(scen, pl, controllers, nominal=nominal, design_kwargs=kwargs, dt_out_s=dt)
+    cmp = compare(scen, pl, controllers, nominal=nominal, design_kwargs=kwargs, dt_out_s=dt, sim_kwargs=sim_kwargs)
+    for r in cmp.runs:
+        warn_if_eta_below_scenario_bound(r.design, scen)
     files: dict[str, object] = {"plot": None, "csv": []}
     if plot is not None:
-        from ..plots import save_comparison  # matplotlib loads only when a plot is asked for
+        from ..plots import save_comparison, save_initial_states  # matplotlib loads only when a plot is asked for
 
-        save_comparison([r.result for r in cmp.runs], plot)
+        if len(x0s) > 1:
+            extra = [
+                compare(
+                    with_overrides(scen, x0=v),
+                    pl,
+                    controllers,
+                    nominal=nominal,
+                    design_kwargs=kwargs,
+                    dt_out_s=dt,
+                    sim_kwargs=sim_kwargs,
+                )
+                for v in x0s[1:]
+            ]
+            save_initial_states([cmp, *extra], plot)
+        else:
+            save_comparison([r.result for r in cmp.runs], plot)
         files["plot"] = str(plot)
     if csv is not None:
         files["csv"] = _write_csvs(cmp, csv)
