@@ -30,7 +30,7 @@ from __future__ import annotations
 import csv
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -39,9 +39,11 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from .design import DisturbanceBounds, EtaBelowBoundWarning, OismcDesign, eta_lower_bound, smooth
+from .designfile import DesignFile
 from .errors import ParameterError, SimulationDiverged
 from .model import INPUT_NAMES, STATE_NAMES, FloatArray
-from .scenarios import Scenario
+from .model import plant as preset_plant
+from .scenarios import Scenario, scenario
 
 FALL_TILT_RAD = math.pi / 2
 #: Right-hand-side evaluations allowed per simulated second before the run is declared stalled. Every
@@ -353,3 +355,45 @@ def simulate(
     for i, t in enumerate(sol.t):
         us[i], _, ss[i] = ctrl.control(float(t), xs[i], sol.y[6:, i])
     return SimResult(scen.name, plant.name, name, sol.t, xs, us, ss, refs_of(sol.t), layer)
+
+
+def warn_if_eta_below_bounds_of(
+    eta: float, plant_preset: str, scenario_names: Sequence[str], *, sliding: bool = True
+) -> list[str]:
+    """The eq. 4.45 check of ``warn_if_eta_below_scenario_bound`` for a design file's OISMC.
+
+    For commands that hold a design file rather than an ``OismcDesign`` (``hil``, ``compare``):
+    G = pinv(B) of ``plant_preset``'s design model. Warns once per offending scenario and returns their
+    names (none for a non-sliding design).
+    """
+    if not sliding:
+        return []
+    b = preset_plant(plant_preset).b
+    g: FloatArray = np.asarray(np.linalg.pinv(b), dtype=np.float64)
+    offending = []
+    for name in scenario_names:
+        scen = scenario(name)
+        bounds = scenario_bounds(scen)
+        if bounds is None:
+            continue
+        bound = eta_lower_bound(g, b, bounds)
+        if eta < bound:
+            offending.append(name)
+            warnings.warn(
+                f"{name}: eta = {eta:g} is below the eq. 4.45 bound {bound:.4g} for this scenario's own "
+                f"disturbances on {plant_preset} (max |xi| = {bounds.matched:.4g}, max |f_u| = "
+                f"{bounds.unmatched:.4g}, rho = {bounds.rho:g}): matched-disturbance rejection is not guaranteed",
+                EtaBelowBoundWarning,
+                stacklevel=2,
+            )
+    return offending
+
+
+def warn_design_eta(df: DesignFile, plant_preset: str | None, scenario_names: Sequence[str]) -> list[str]:
+    """``warn_if_eta_below_bounds_of`` for a ``twmr.designfile.DesignFile`` (its eta, plant, sliding flag).
+
+    ``plant_preset`` overrides the design's plant (``None``: the design's). Each scenario runs with its own
+    nominal law, but the OISMC's G = pinv(B) and hence eq. 4.45 do not depend on it.
+    """
+    preset = plant_preset or str(df.plant)
+    return warn_if_eta_below_bounds_of(float(df.eta), preset, scenario_names, sliding=bool(df.sliding))

@@ -22,6 +22,7 @@ from ..compare import (
 from ..errors import UsageError
 from ..report import check_out_dir, finite, write_report
 from ..scenarios import SCENARIOS
+from ..simulate import warn_design_eta
 from ._common import parse_float
 
 _DESCRIPTION = """\
@@ -167,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
         map_amplitude=_floats("--map-amplitude", args.map_amplitude),
         hil=not args.no_hil,
     )
+    warn_design_eta(cfg.design, None, cfg.scenarios)  # eq. 4.45 against each scenario's own disturbances
     cache_dir = None if args.no_cache else (Path(args.cache) if args.cache else default_cache_dir())
     argv = ["twmr", "compare", *sys.argv[2:]] if sys.argv[1:2] == ["compare"] else None
     res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv)

@@ -17,6 +17,7 @@ from ..metrics import evaluate
 from ..model import PRESETS
 from ..protocol import Fault, Mode
 from ..scenarios import SCENARIOS, scenario
+from ..simulate import warn_design_eta
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -207,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
             firmware_for(scenario_design(load_design(args.design), scenario(args.scenario)))
         argv = [a for a in sys.argv[2:]] if sys.argv[1:2] == ["hil"] else _rebuild_argv(args)
         return _in_guest(args, _strip_vm(argv))
+    warn_design_eta(load_design(args.design), args.plant, [args.scenario])  # eq. 4.45 vs this scenario
     res = run_hil(
         args.scenario,
         plant_preset=args.plant,
