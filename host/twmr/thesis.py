@@ -699,6 +699,7 @@ def verdict_row(ctx: Context, name: str) -> VerdictRow:
     s0 = {c: (0.0 if sl is None else sl.initial_abs) for c, sl in slide.items()}
     r_o, r_s = reach["oismc"], reach["smc"]
     so = slide["oismc"]
+    after = None if so is None else so.max_abs_after_reaching
     leaves = (
         so is not None
         and so.max_abs_after_reaching is not None
