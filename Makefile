@@ -12,7 +12,7 @@ SCENARIO ?= case3-matched
 OUT ?= out
 GUEST_OUT := build/guest
 
-.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare fuzz faults codegen-check
+.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare thesis fuzz faults codegen-check
 
 ## setup: system packages (QEMU + guest kernel for vcan, ARM toolchain) and the Python venv
 setup: setup-python setup-system
@@ -40,7 +40,7 @@ hil: setup firmware
 	$(TWMR) hil $(SCENARIO) --plot $(OUT)/hil-$(SCENARIO).png --log $(OUT)/hil-$(SCENARIO).log --csv $(OUT)/hil-$(SCENARIO).csv
 
 ## test: every suite; CI runs exactly this
-test: setup firmware lint codegen-check test-host verify pil compare fuzz faults test-guest
+test: setup firmware lint codegen-check test-host verify pil compare thesis fuzz faults test-guest
 
 lint:
 	$(VENV)/bin/ruff check host tests bench
@@ -57,6 +57,10 @@ verify:
 
 pil:
 	$(TWMR) pil --max-instructions 800
+
+# Thesis chapter 5 regenerated (every figure and table with a status, the three-claim verdict), a CI artifact.
+thesis:
+	mkdir -p artifacts && $(TWMR) thesis --quick --out artifacts/thesis
 
 # libFuzzer (clang, ASan + UBSan) on the frame decoders, the E2E check and the core: 60 s, no finding allowed.
 fuzz:

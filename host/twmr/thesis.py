@@ -776,6 +776,7 @@ def sign_chattering(ctx: Context) -> tuple[list[list[str]], str]:
             else:
                 ax.step(tf[win], uf[win, 0], where="post", color=c, label=f"{law.upper()} C_L")
         ax.set_title(f"{label}, {w0:g}-{w1:g} s", fontsize="small")
+        ax.locator_params(axis="x", nbins=4)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("torque (N*m)")
         ax.grid(True, alpha=0.3)
@@ -812,8 +813,8 @@ table{border-collapse:collapse;margin:.4em 0 1em;font-size:13px}th,td{border:1px
 vertical-align:top}th{background:#f0f0f0;text-align:left}tr:nth-child(even) td{background:#fafafa}
 code{background:#f3f3f3;padding:0 3px;border-radius:3px;font-size:90%}pre{background:#f6f6f6;padding:.7em;
 overflow-x:auto}
-.item{display:flex;gap:1.2em;align-items:flex-start;flex-wrap:wrap}.item .fig{flex:1 1 640px;min-width:0}
-.item .fig img{max-width:100%;border:1px solid #ddd}.item .nums{flex:0 1 420px}.item.wide .fig{flex-basis:100%}
+.item{display:flex;gap:1.2em;align-items:flex-start;flex-wrap:wrap}.item .fig{flex:1 1 800px;min-width:0}
+.item .fig img{max-width:100%;border:1px solid #ddd}.item .nums{flex:0 1 360px}.item.wide .nums{flex-basis:300px}
 .status{display:inline-block;padding:0 .5em;border-radius:3px;font-size:12px;font-weight:bold;margin-left:.4em}
 .s-produced{background:#d9f2d9;color:#135213}.s-assumed{background:#fff0c2;color:#6b4f00}
 .s-not-produced{background:#f6d5d5;color:#7a1212}
