@@ -47,7 +47,8 @@ def test_index_puts_the_thesis_numbers_beside_ours(quick_index: Path) -> None:
     assert {"0.0891", "1.1848", "0.4073", "1.0359", "0.2471", "1.7914"} <= thesis_values
     page = (quick_index / "index.html").read_text()
     # The figure and its numbers table sit in one flex row.
-    assert re.search(r'<div class="item( wide)?"><div class="fig"><a href="figures/fig-5-14\.png">.*?<div class="nums">', page)
+    row = r'<div class="item( wide)?"><div class="fig"><a href="figures/fig-5-14\.png">.*?<div class="nums">'
+    assert re.search(row, page)
 
 
 def test_verdict_covers_every_thesis_scenario_with_three_answers(quick_index: Path) -> None:
