@@ -279,12 +279,8 @@ def _torques_item(scen_name: str, controllers: Sequence[str]) -> Callable[[Conte
     def make(ctx: Context, item: Item) -> Output:
         lines = [(c.upper(), ctx.run(scen_name, c)[0]) for c in controllers]
         out = Output(figure=save_fig(ctx, torques_figure(lines, f"{item.number}: {item.caption}"), item))
-        for c, (_, r) in zip(controllers, lines, strict=True):
-            m = ctx.run(scen_name, c)[1]
-            out.numbers.append(
-                (f"{c.upper()} peak |u|, energy, reversals/s", "-", _effort(m))  # the thesis prints none
-            )
-            del r
+        for c in controllers:  # the thesis prints no numbers for its torque figures: ours only
+            out.numbers.append((f"{c.upper()} peak |u|, energy, reversals/s", "-", _effort(ctx.run(scen_name, c)[1])))
         return out
 
     return make
