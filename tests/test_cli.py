@@ -179,7 +179,7 @@ def test_bad_input_is_one_line_and_exit_2(argv: list[str], contains: str, capsys
 
 def test_unsupported_plot_format_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["simulate", "case1-rates", *SHORT, "--plot", str(tmp_path / "x.gif")]) == 2
-    _one_error_line(capsys.readouterr().err, contains="unsupported format")
+    _one_error_line(capsys.readouterr().err, contains="use a file name ending in .png")
 
 
 def test_argparse_errors_are_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
@@ -239,3 +239,52 @@ def test_help_texts_teach_the_options(capsys: pytest.CaptureFixture[str]) -> Non
         cli.main(["simulate", "--help"])
     text = capsys.readouterr().out
     assert "FILE-<controller>.csv" in text and "exit codes" in text
+
+
+def test_design_on_the_eq_5_1_robot_uses_its_own_parameters(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--plant", "eq-5.1-robot"]) == 0
+    params = capsys.readouterr().out.splitlines()[1]
+    assert "mw_kg=0.5," in params and "mb_kg=7," in params, params
+
+
+def test_param_overrides_one_value_of_the_preset_and_keeps_the_rest(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--plant", "eq-5.1-robot", "--param", "mw_kg=1"]) == 0
+    params = capsys.readouterr().out.splitlines()[1]
+    assert "mw_kg=1," in params and "mb_kg=7," in params, params
+
+
+def test_unknown_option_hint_names_the_subcommand_help_and_the_prefix_is_single(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["design", "--no-such-option"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    _one_error_line(err, contains="see 'twmr design --help'")
+    assert err.count("twmr:") == 1, err
+
+
+def test_every_help_ends_with_the_one_exit_code_table(capsys: pytest.CaptureFixture[str]) -> None:
+    from twmr.errors import exit_code_help
+
+    parser = cli.build_parser()
+    sub = cli._subparser(parser, "design")
+    assert sub is not None
+    for name in ("codegen", "compare", "design", "faults", "flash", "hil", "pil", "replay", "scenarios", "simulate"):
+        sp = cli._subparser(parser, name)
+        assert sp is not None
+        assert sp.format_help().rstrip().endswith(exit_code_help()), name
+
+
+def test_help_examples_name_only_existing_scenarios() -> None:
+    import re
+
+    from twmr.scenarios import SCENARIOS
+
+    parser = cli.build_parser()
+    for name in ("compare", "design", "faults", "hil", "pil", "replay", "simulate", "verify"):
+        sp = cli._subparser(parser, name)
+        assert sp is not None
+        text = f"{sp.description}\n{sp.epilog}"  # the raw examples (option help is wrapped at hyphens)
+        for found in re.findall(r"\b(case\d-[a-z0-9-]+|setpoint-[a-z]+)\b", text):
+            assert found in SCENARIOS, f"twmr {name} --help names unknown scenario {found!r}"

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import control
@@ -207,9 +207,15 @@ def design(
     if eta is None:
         eta = bound
     elif sliding and eta < bound:
+        matched_only = eta_lower_bound(g, plant.b, replace(b_, unmatched=0.0))
+        what = (
+            f"it covers the matched part {matched_only:.4g} but not the declared unmatched |f_u| <= {b_.unmatched:.4g}"
+            if eta >= matched_only
+            else "matched-disturbance rejection is not guaranteed by it"
+        )
         warnings.warn(
-            f"eta = {eta:g} is below the eq. 4.45 bound {bound:.4g} for the declared disturbances: "
-            "matched-disturbance rejection is not guaranteed",
+            f"eta = {eta:g} is below the eq. 4.45 bound {bound:.4g} ({what}); the bound is sufficient, not "
+            "necessary: see the robustness map in docs/compare.md ('Eq. 4.45') for where rejection holds anyway",
             EtaBelowBoundWarning,
             stacklevel=2,
         )

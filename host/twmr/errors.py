@@ -61,3 +61,24 @@ class FlashError(TwmrError):
     """Flashing refused or failed: wrong image, no probe, low target voltage, verify failure."""
 
     exit_code = 6
+
+
+#: Interrupted by Ctrl-C (128 + SIGINT, as shells report it).
+EXIT_INTERRUPTED = 130
+
+#: The one exit-code table of every ``twmr`` command (``--help`` shows it; tests check the codes against it).
+EXIT_CODES: dict[int, str] = {
+    0: "ok",
+    1: "a check failed: mismatches, drift, a requirement, a protocol violation",
+    UsageError.exit_code: "bad input: a flag value, a design file, a path (nothing was run or written)",
+    SimulationDiverged.exit_code: "the simulated robot fell (|tilt| > pi/2) or the solver failed",
+    HilError.exit_code: "a run failed: HIL timeout or crash, the guest VM, a build",
+    ToolMissing.exit_code: "a tool is missing (compiler, QEMU, flasher)",
+    FlashError.exit_code: "flashing refused or failed",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C)",
+}
+
+
+def exit_code_help() -> str:
+    """``EXIT_CODES`` as the block every ``--help`` ends with."""
+    return "exit codes (every twmr command):\n" + "\n".join(f"  {k:<3} {v}" for k, v in EXIT_CODES.items())

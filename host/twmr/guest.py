@@ -90,8 +90,7 @@ def run_command_in_guest(
     for opt, path in shared.items():
         dest = outputs[opt]
         assert dest is not None
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, dest)
+        shutil.copyfile(path, dest)  # the command checked that dest's folder exists before the guest booted
     report: dict[str, Any] = json.loads(result.read_text())
     report.setdefault("_guest_returncode", r.returncode)
     for ln in (r.stderr or "").splitlines():

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import warnings
-from dataclasses import fields
+from dataclasses import fields, replace
+from pathlib import Path
 from typing import Any
 
 from ..design import SMOOTHINGS, THESIS_Q, THESIS_R, DisturbanceBounds, OismcDesign, design
@@ -38,6 +40,21 @@ def parse_float(option: str, text: str, *, positive: bool = False) -> float:
     return value
 
 
+def check_output_file(option: str, path: Path, suffixes: tuple[str, ...] | None = None) -> None:
+    """Refuse (UsageError) an output path whose folder does not exist, that is a folder, or has a wrong suffix.
+
+    Output folders are never created implicitly (only ``--out DIR`` of report commands does).
+    """
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {str(path)!r}: use a file name ending in {', '.join(suffixes)}")
+    if path.is_dir():
+        raise UsageError(f"{option} {str(path)!r} is a folder, expected a file name")
+    if not path.parent.is_dir():
+        raise UsageError(f"{option} {str(path)!r}: folder {str(path.parent)!r} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise UsageError(f"{option} {str(path)!r}: folder {str(path.parent)!r} is not writable")
+
+
 def parse_vector(option: str, text: str, n: int) -> tuple[float, ...]:
     """A comma-separated list of exactly ``n`` finite floats."""
     parts = [p for p in text.replace(" ", "").split(",") if p != ""]
@@ -46,8 +63,13 @@ def parse_vector(option: str, text: str, n: int) -> tuple[float, ...]:
     return tuple(parse_float(option, p) for p in parts)
 
 
-def parse_params(items: list[str] | None) -> Params:
-    """Table 5.1 parameters with ``NAME=VALUE`` overrides applied (validated by ``Params``)."""
+def parse_params(items: list[str] | None, base: Params | None = None) -> Params | None:
+    """``base`` (default: Table 5.1) with the ``NAME=VALUE`` overrides applied; None when there are none.
+
+    None lets the plant preset keep its own parameters (``eq-5.1-robot`` is not the Table 5.1 robot).
+    """
+    if not items:
+        return None
     values: dict[str, float] = {}
     for item in items or []:
         name, sep, text = item.partition("=")
@@ -57,7 +79,7 @@ def parse_params(items: list[str] | None) -> Params:
         if name not in PARAM_NAMES:
             raise UsageError(f"--param: unknown parameter {name!r}; known: {', '.join(PARAM_NAMES)}")
         values[name] = parse_float(f"--param {name}", text)
-    return Params(**values)
+    return replace(base or Params(), **values)
 
 
 def add_plant_options(p: argparse.ArgumentParser) -> None:
@@ -73,7 +95,8 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
         action="append",
         metavar="NAME=VALUE",
         help=(
-            "override one Table 5.1 parameter (repeatable), SI units: "
+            "override one parameter of the preset's robot (repeatable; the others keep the preset's values), "
+            "SI units: "
             + ", ".join(PARAM_NAMES)
             + ". On 'table-5.1' it changes the nonlinear plant and its linearisation; on 'thesis-eq-5.1' the "
             "printed A, B stay (only parameter-variation scenarios use the parameters). Example: "
@@ -150,8 +173,9 @@ def add_design_options(p: argparse.ArgumentParser) -> None:
 
 def build_plant(args: argparse.Namespace) -> Plant:
     """The plant preset of ``args.plant`` with the ``--param`` overrides."""
-    params = parse_params(args.param)
-    pl = plant(args.plant, params)
+    preset = plant(args.plant)
+    params = parse_params(args.param, preset.params)
+    pl = preset if params is None else plant(args.plant, params)
     if args.param and not pl.nonlinear:
         warnings.warn(
             f"--param on '{pl.name}' keeps the printed A and B; only parameter-variation scenarios use it",

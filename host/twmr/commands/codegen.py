@@ -32,7 +32,6 @@ examples:
   twmr codegen                         # regenerate firmware/generated/
   twmr codegen --check                 # CI: fail if the committed files drifted
   twmr codegen --design my.toml --out build/my   # another design, elsewhere
-exit codes: 0 ok, 1 --check found drift, 2 the design cannot be implemented
 """
 
 

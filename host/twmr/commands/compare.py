@@ -50,8 +50,7 @@ examples:
   twmr compare --scenarios case3-matched case4-place --plant thesis-eq-5.1
   twmr compare --quick --ts-grid 1,2,5,10 --word-grid 14,16,32 --out out/small
   bash hil/vm/run-in-guest.sh --rwdir out -- .venv/bin/twmr compare --quick   # with the HIL over vcan
-exit codes: 0 ok (unstable variants are results), 2 bad input (unknown scenario, empty sweep,
-Ts out of range, --out is a file)
+
 """
 
 

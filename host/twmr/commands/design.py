@@ -29,8 +29,6 @@ examples:
   twmr design                                   # eq. 5.1 plant, eq. 5.4 gain
   twmr design --plant table-5.1 --eta auto      # physical plant, eta from eq. 4.45
   twmr design --nominal place --json            # case 4 pole placement, machine-readable
-exit codes: 0 ok, 2 bad input (unknown preset, non-physical parameter, non-positive gain,
-uncontrollable pair)
 """
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from .. import faults, guest
 from ..errors import UsageError
 from ..faultbus import FaultSpec
+from ._common import check_output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -91,8 +92,8 @@ def run(args: argparse.Namespace) -> int:
     if args.no_matrix and not args.limits:
         raise UsageError("--no-matrix without --limits leaves nothing to run")
     matrix = _matrix(args)
-    if args.markdown is not None and args.markdown.is_dir():
-        raise UsageError(f"--markdown {args.markdown} is a directory, expected a file name")
+    if args.markdown is not None:
+        check_output_file("--markdown", args.markdown, (".md", ".markdown"))
     controller: faults.DelayLimits = {}
     if args.limits and args.result_file is None:
         # The controller's own delay tolerance: simulation only, on this side (quick here, slow in the guest).
@@ -105,7 +106,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         report = _run_here(args, matrix, scenarios, ts_list, duration)
         if args.markdown is not None:
-            args.markdown.parent.mkdir(parents=True, exist_ok=True)
             args.markdown.write_text(report["markdown"] + "\n\n" + report.get("limits_markdown", "") + "\n")
         if args.result_file is not None:
             args.result_file.write_text(json.dumps(report))

@@ -17,6 +17,7 @@ from ..metrics import evaluate
 from ..model import PRESETS
 from ..protocol import Fault, Mode
 from ..scenarios import SCENARIOS, scenario
+from ._common import check_output_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -182,16 +183,27 @@ def _report(res: HilResult) -> dict:
     return d
 
 
+#: The frame-log formats ``--log`` writes (python-can picks the writer from the suffix).
+LOG_SUFFIXES = (".log", ".asc", ".blf")
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every output path is writable where asked, before any build or guest boot (no folder is created)."""
+    from ..plots import FORMATS
+
+    for option, suffixes in (("--log", LOG_SUFFIXES), ("--csv", (".csv",)), ("--plot", FORMATS),
+                             ("--fault-events", (".jsonl", ".json"))):  # fmt: skip
+        path = getattr(args, option[2:].replace("-", "_"))
+        if path is not None:
+            check_output_file(option, path, suffixes)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be positive, got {args.duration}")
     if args.timeout <= 0:
         raise UsageError(f"--timeout must be positive, got {args.timeout}")
-    for path in (args.log, args.csv, args.plot):
-        if path is not None and path.is_dir():
-            raise UsageError(f"{path} is a directory, expected a file name")
-    if args.log is not None and args.log.suffix not in (".log", ".asc", ".blf"):
-        raise UsageError(f"--log {args.log}: use a .log (candump), .asc or .blf file name")
+    check_outputs(args)
     if args.faults is not None:
         FaultSpec.parse(args.faults)  # a malformed spec fails here, in one line, before any guest boots
         if args.mode != "lockstep":

@@ -30,10 +30,9 @@ when valgrind is installed. Target: under 800 Cortex-M4 instructions per step.
 _EPILOG = """\
 examples:
   twmr pil                          # 100000 vectors + all thesis scenarios
-  twmr pil --vectors 10000 --scenario case1-initial-conditions --json
+  twmr pil --vectors 10000 --scenario case1-rates --json
   twmr pil --max-instructions 800   # also fail (exit 1) above the target
 needs: gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm (hil/arm/install.sh)
-exit codes: 0 bit-exact, 1 mismatches (or over --max-instructions), 2 bad design, 4 build/QEMU failed, 5 tool missing
 """
 
 

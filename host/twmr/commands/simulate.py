@@ -10,7 +10,15 @@ from pathlib import Path
 from ..comparison import CONTROLLERS, Comparison, compare, header, text_tables, to_json, with_overrides
 from ..errors import UsageError
 from ..scenarios import SCENARIOS, scenario
-from ._common import add_design_options, add_plant_options, build_plant, design_kwargs, parse_float, parse_vector
+from ._common import (
+    add_design_options,
+    add_plant_options,
+    build_plant,
+    check_output_file,
+    design_kwargs,
+    parse_float,
+    parse_vector,
+)
 
 _DESCRIPTION = """\
 Simulate a named scenario (see 'twmr scenarios') in closed loop with each
@@ -44,7 +52,6 @@ examples:
   twmr simulate case3-matched --plant thesis-eq-5.1 --controller oismc lqr
   twmr simulate case3-matched --plant table-5.1 --json --plot out/case3.png --csv out/case3.csv
   twmr simulate case1-tilt-large --torque-limit 5      # the robot falls: exit 3
-exit codes: 0 ok, 2 bad input, 3 the simulated robot fell (|tilt| > pi/2) or the solver failed
 """
 )
 
@@ -100,11 +107,6 @@ def _controllers(args: argparse.Namespace, nominal: str) -> list[str]:
     return names
 
 
-def _check_output_folder(option: str, path: Path) -> None:
-    if not path.parent.is_dir():
-        raise UsageError(f"{option} {str(path)!r}: folder {str(path.parent)!r} does not exist")
-
-
 def _write_csvs(cmp: Comparison, path: Path) -> list[str]:
     paths = csv_paths(path, [r.name for r in cmp.runs])
     written = []
@@ -135,9 +137,11 @@ def run(args: argparse.Namespace) -> int:
     plot = None if args.plot is None else Path(args.plot)
     csv = None if args.csv is None else Path(args.csv)
     if plot is not None:
-        _check_output_folder("--plot", plot)
+        from ..plots import FORMATS
+
+        check_output_file("--plot", plot, FORMATS)
     if csv is not None:
-        _check_output_folder("--csv", csv)
+        check_output_file("--csv", csv)
     pl = build_plant(args)
     kwargs = design_kwargs(args)
     cmp = compare(scen, pl, controllers, nominal=nominal, design_kwargs=kwargs, dt_out_s=dt)

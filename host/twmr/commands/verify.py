@@ -35,7 +35,6 @@ examples:
   twmr verify                          # 10^6 vectors + all thesis scenarios
   twmr verify --vectors 20000 --no-scenarios --sanitize   # quick, under UBSan/ASan
   twmr verify --design design/word16.toml --json
-exit codes: 0 bit-exact, 1 mismatches found, 2 bad design, 4 harness build/run failed, 5 gcc missing
 """
 
 
