@@ -166,6 +166,12 @@ def parse_design(data: dict[str, Any], source: str = "<dict>") -> DesignFile:
             kw[name] = _number(name, kw[name])
     if "word_bits" in kw and kw["word_bits"] not in (16, 32):
         raise CodegenError(f"{source}: fixedpoint.word_bits must be 16 or 32, got {kw['word_bits']!r}")
+    for name in ("plant", "nominal", "method", "lqr_weights", "smoothing"):
+        if name in kw and not isinstance(kw[name], str):
+            raise CodegenError(f"{source}: {name} must be a string, got {kw[name]!r}")
+    for name in ("q", "r", "poles"):
+        if name in kw and not isinstance(kw[name], list):
+            raise CodegenError(f"{source}: nominal.{name} must be a list, got {kw[name]!r}")
     for name in ("q", "r"):
         if name in kw:
             kw[name] = tuple(_number(f"nominal.{name}", v) for v in kw[name])

@@ -20,6 +20,15 @@ from ..model import PRESETS, Params, Plant, plant
 from ..scenarios import SCENARIOS, THESIS_SCENARIOS
 
 PARAM_NAMES = tuple(f.name for f in fields(Params))
+
+#: The one seed default of every command with a ``--seed`` (random vectors, fault injectors).
+DEFAULT_SEED = 1
+#: The longest run any command accepts (simulated seconds): longer ones are refused before work starts.
+MAX_DURATION_S = 3600.0
+#: The most output samples a simulation keeps per controller (duration / dt): about 100 MB of float64.
+MAX_SAMPLES = 1_000_000
+#: The most random vectors one ``verify`` / ``pil`` run takes (memory of the vectorised twin).
+MAX_VECTORS = 10_000_000
 _DEFAULT_BOUNDS = DisturbanceBounds()
 
 
@@ -38,6 +47,74 @@ def parse_float(option: str, text: str, *, positive: bool = False) -> float:
     if positive and value <= 0:
         raise UsageError(f"{option} must be positive, got {text}")
     return value
+
+
+def seed_type(text: str) -> int:
+    """argparse ``type=`` of ``--seed``: a whole number 0 <= seed < 2**32."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in 0..4294967295, got {value}")
+    return value
+
+
+def count_type(limit: int) -> Any:
+    """argparse ``type=`` of a count: a whole number 0 <= n <= ``limit``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not 0 <= value <= limit:
+            raise argparse.ArgumentTypeError(f"must be in 0..{limit}, got {value}")
+        return value
+
+    return parse
+
+
+def duration_type(text: str) -> float:
+    """argparse ``type=`` of ``--duration``: seconds, 0 < s <= ``MAX_DURATION_S``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value <= MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"must be in (0, {MAX_DURATION_S:g}] s, got {text}")
+    return value
+
+
+def positive_number_type(text: str) -> float:
+    """argparse ``type=``: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def positive_seconds_type(text: str) -> float:
+    """argparse ``type=`` of a timeout: seconds, 0 < s <= ``MAX_DURATION_S``."""
+    value = positive_number_type(text)
+    if value > MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_DURATION_S:g} s, got {text}")
+    return value
+
+
+def check_input_file(option: str, path: Path, suffixes: tuple[str, ...] | None = None) -> None:
+    """Refuse (UsageError) an input path that is missing, a folder, unreadable or of a wrong suffix."""
+    if not path.exists():
+        raise UsageError(f"{option} {str(path)!r}: no such file")
+    if path.is_dir():
+        raise UsageError(f"{option} {str(path)!r} is a folder, expected a file")
+    if not os.access(path, os.R_OK):
+        raise UsageError(f"{option} {str(path)!r}: not readable")
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {str(path)!r}: expected a file ending in {', '.join(suffixes)}")
 
 
 def check_output_file(option: str, path: Path, suffixes: tuple[str, ...] | None = None) -> None:

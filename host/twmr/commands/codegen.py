@@ -9,6 +9,7 @@ from pathlib import Path
 
 from .. import codegen
 from ..designfile import load_design
+from ..errors import UsageError
 
 _DESCRIPTION = """\
 Turn the controller design (default design/default.toml) into the constants of
@@ -53,9 +54,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else codegen.GENERATED_DIR
+    if not out.is_dir():
+        what = "is not a folder" if out.exists() else "does not exist (create it first)"
+        raise UsageError(f"--out {str(out)!r} {what}")
     df = load_design(args.design)
     files, notes = codegen.generate_all(df)
-    out = Path(args.out) if args.out else codegen.GENERATED_DIR
     for note in notes:
         print(f"twmr: note: {note}", file=sys.stderr)
     if args.check:

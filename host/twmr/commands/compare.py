@@ -153,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     jobs = cpu_count() if args.jobs is None else int(parse_float("--jobs", args.jobs, positive=True))
     if args.jobs is not None and (jobs < 1 or float(args.jobs) != jobs):
         raise UsageError(f"--jobs must be a whole number >= 1, got {args.jobs}")
+    if jobs > 4 * cpu_count():
+        raise UsageError(f"--jobs {jobs}: more than 4 workers per core ({cpu_count()} here) only adds memory")
     cfg = make_config(
         scenarios=args.scenarios,
         plant=args.plant,

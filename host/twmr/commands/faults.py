@@ -10,7 +10,7 @@ from pathlib import Path
 from .. import faults, guest
 from ..errors import UsageError
 from ..faultbus import FaultSpec
-from ._common import check_output_file
+from ._common import DEFAULT_SEED, check_output_file, duration_type, seed_type
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,8 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenarios", nargs="+", metavar="NAME", help="scenarios (default: quick 1, full 2)")
     p.add_argument("--specs", nargs="+", metavar="SPEC", help="run these fault specs instead of the matrix")
     p.add_argument("--ts", default="5", metavar="MS,...", help="sample times in ms (default 5, the design's)")
-    p.add_argument("--duration", type=float, metavar="S", help="per run (default: quick 1.5 s, full 3 s)")
-    p.add_argument("--seed", type=int, default=1, help="seed of the fault RNGs (default 1)")
+    p.add_argument("--duration", type=duration_type, metavar="S",
+                   help="simulated seconds per run (default: quick 1.5, full 3)")  # fmt: skip
+    p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
+                   help=f"seed of the fault RNGs (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument("--limits", action="store_true", help="also search the largest drop rate and delay per Ts")
     p.add_argument("--no-matrix", action="store_true", help="with --limits: only the limit search")
     p.add_argument("--channel", default="vcan0", help="vcan channel (default vcan0)")

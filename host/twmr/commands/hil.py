@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -17,7 +18,16 @@ from ..metrics import evaluate
 from ..model import PRESETS
 from ..protocol import Fault, Mode
 from ..scenarios import SCENARIOS, scenario
-from ._common import check_output_file
+from ..vm import _check_channel
+from ._common import (
+    DEFAULT_SEED,
+    MAX_DURATION_S,
+    check_input_file,
+    check_output_file,
+    duration_type,
+    positive_seconds_type,
+    seed_type,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,8 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
     p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default lockstep")
-    p.add_argument("--duration", type=float, metavar="S", help="override the scenario duration")
-    p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="lockstep wait per torque frame (1 s)")
+    p.add_argument("--duration", type=duration_type, metavar="S",
+                   help=f"simulated seconds instead of the scenario's (at most {MAX_DURATION_S:g})")  # fmt: skip
+    p.add_argument("--timeout", type=positive_seconds_type, default=1.0, metavar="S",
+                   help="lockstep wait per torque frame in s (default 1)")  # fmt: skip
     p.add_argument("--firmware", type=Path, default=DEFAULT_FIRMWARE, help="Linux firmware executable to start")
     p.add_argument("--no-firmware", action="store_true", help="do not start a firmware: a board is on the bus")
     p.add_argument("--vm", choices=("auto", "always", "never"), default="auto",
@@ -66,7 +78,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", type=Path, help="PNG of the responses, torques and sliding variables")
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below and docs/faults.md)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fault injector's RNGs (default 0)")
+    p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
+                   help=f"seed of the fault injector's RNGs (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument("--fault-events", type=Path, metavar="FILE", help="JSON lines of every action of the injector")
     p.add_argument("--on-fault", choices=("stop", "clear", "continue"), default="stop",
                    help="when the firmware latches FAULT: end the run (default), clear it and enable "
@@ -199,11 +212,17 @@ def check_outputs(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.duration is not None and not args.duration > 0:
-        raise UsageError(f"--duration must be positive, got {args.duration}")
-    if args.timeout <= 0:
-        raise UsageError(f"--timeout must be positive, got {args.timeout}")
     check_outputs(args)
+    if args.interface == "socketcan":
+        try:
+            _check_channel(args.channel)
+        except ValueError as exc:
+            raise UsageError(f"--channel: {exc}") from None
+    if not args.no_firmware and args.firmware != DEFAULT_FIRMWARE:
+        check_input_file("--firmware", args.firmware)
+        if not os.access(args.firmware, os.X_OK):
+            raise UsageError(f"--firmware {str(args.firmware)!r}: not executable")
+    df = load_design(args.design)  # a bad design fails here, in one line, before any build or boot
     if args.faults is not None:
         FaultSpec.parse(args.faults)  # a malformed spec fails here, in one line, before any guest boots
         if args.mode != "lockstep":
@@ -211,12 +230,12 @@ def run(args: argparse.Namespace) -> int:
         if args.no_firmware:
             raise UsageError("--faults needs a firmware the runner starts (--no-firmware is a board on the bus)")
     if args.build_only:
-        print(firmware_for(scenario_design(load_design(args.design), scenario(args.scenario))))
+        print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
     if _needs_vm(args):
         if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
             # Build on the host: a compiler inside the emulated guest is slow.
-            firmware_for(scenario_design(load_design(args.design), scenario(args.scenario)))
+            firmware_for(scenario_design(df, scenario(args.scenario)))
         argv = [a for a in sys.argv[2:]] if sys.argv[1:2] == ["hil"] else _rebuild_argv(args)
         return _in_guest(args, _strip_vm(argv))
     res = run_hil(

@@ -8,7 +8,10 @@ import json
 from ..designfile import load_design
 from ..errors import UsageError
 from ..pil import TARGET_INSTRUCTIONS, pil
-from ._common import selected_scenarios
+from ._common import DEFAULT_SEED, MAX_VECTORS, count_type, positive_number_type, seed_type, selected_scenarios
+
+#: The most single-step repetitions per closed-loop step (each one is a QEMU batch over ~26 000 steps).
+MAX_REPEAT = 100
 
 _DESCRIPTION = """\
 Processor-in-the-loop. Build the controller core (firmware/core/oismc.c) and
@@ -45,22 +48,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--design", metavar="FILE.toml", help="design file (default: design/default.toml)")
-    p.add_argument("--vectors", type=int, default=100_000, metavar="N", help="random vectors (default 100000)")
-    p.add_argument("--seed", type=int, default=1, metavar="S", help="seed of the random vectors (default 1)")
+    p.add_argument("--vectors", type=count_type(MAX_VECTORS), default=100_000, metavar="N",
+                   help=f"random vectors (default 100000, at most {MAX_VECTORS})")  # fmt: skip
+    p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED, metavar="S",
+                   help=f"seed of the random vectors (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument("--scenario", action="append", metavar="NAME", help="only these scenarios (repeatable)")
     p.add_argument("--no-scenarios", action="store_true", help="skip the closed-loop scenarios")
     p.add_argument(
         "--repeat",
-        type=int,
+        type=count_type(MAX_REPEAT),
         default=8,
         metavar="R",
         help="time each closed-loop step alone R times for the per-step maximum (resolution 40/R instructions; "
-        "0: batch means only; default 8)",
+        f"0: batch means only; default 8, at most {MAX_REPEAT})",
     )
     p.add_argument("--no-host-count", action="store_true", help="skip the callgrind count on the host")
     p.add_argument(
         "--max-instructions",
-        type=float,
+        type=positive_number_type,
         default=None,
         metavar="N",
         help=f"fail when the per-step maximum (or mean) is N or more (the target is {TARGET_INSTRUCTIONS})",

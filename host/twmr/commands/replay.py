@@ -10,6 +10,8 @@ from ..designfile import load_design
 from ..hil import scenario_design
 from ..replay import replay
 from ..scenarios import SCENARIOS, scenario
+from ._common import check_input_file
+from .hil import LOG_SUFFIXES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_input_file("LOG", args.log, LOG_SUFFIXES)
     df = load_design(args.design)
     if args.scenario is not None:
         df = scenario_design(df, scenario(args.scenario))

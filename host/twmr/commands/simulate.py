@@ -11,6 +11,8 @@ from ..comparison import CONTROLLERS, Comparison, compare, header, text_tables, 
 from ..errors import UsageError
 from ..scenarios import SCENARIOS, scenario
 from ._common import (
+    MAX_DURATION_S,
+    MAX_SAMPLES,
     add_design_options,
     add_plant_options,
     build_plant,
@@ -123,8 +125,8 @@ def _write_csvs(cmp: Comparison, path: Path) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     scen = scenario(args.scenario)
     duration = None if args.duration is None else parse_float("--duration", args.duration, positive=True)
-    if duration is not None and duration > 3600:
-        raise UsageError(f"--duration {duration:g} s is more than an hour; split the run")
+    if duration is not None and duration > MAX_DURATION_S:
+        raise UsageError(f"--duration {duration:g} s is more than {MAX_DURATION_S:g} s; split the run")
     x0 = None if args.x0 is None else parse_vector("--x0", args.x0, 6)
     if x0 is not None and abs(x0[0]) >= math.pi / 2:
         raise UsageError(f"--x0: initial tilt {x0[0]:g} rad is beyond pi/2: the robot starts fallen")
@@ -132,6 +134,10 @@ def run(args: argparse.Namespace) -> int:
     scen = with_overrides(scen, duration_s=duration, x0=x0)
     if dt > scen.duration_s / 2:
         raise UsageError(f"--dt {dt:g} s is too coarse for a {scen.duration_s:g} s run")
+    if scen.duration_s / dt > MAX_SAMPLES:
+        raise UsageError(
+            f"--dt {dt:g} s gives {scen.duration_s / dt:.3g} samples over {scen.duration_s:g} s; at most {MAX_SAMPLES}"
+        )
     nominal = args.nominal or scen.nominal
     controllers = _controllers(args, nominal)
     plot = None if args.plot is None else Path(args.plot)
@@ -141,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
 
         check_output_file("--plot", plot, FORMATS)
     if csv is not None:
-        check_output_file("--csv", csv)
+        check_output_file("--csv", csv, (".csv",))
     pl = build_plant(args)
     kwargs = design_kwargs(args)
     cmp = compare(scen, pl, controllers, nominal=nominal, design_kwargs=kwargs, dt_out_s=dt)

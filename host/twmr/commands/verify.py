@@ -9,7 +9,7 @@ import sys
 from ..designfile import load_design
 from ..errors import UsageError
 from ..verify import verify
-from ._common import selected_scenarios
+from ._common import DEFAULT_SEED, MAX_VECTORS, count_type, seed_type, selected_scenarios
 
 _DESCRIPTION = """\
 Compile the fixed-point OISMC core with the design's generated constants
@@ -47,11 +47,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--design", metavar="FILE.toml", help="design file (default: design/default.toml)")
-    p.add_argument("--vectors", type=int, default=1_000_000, metavar="N", help="random vectors (default 1000000)")
-    p.add_argument("--seed", type=int, default=1, metavar="S", help="seed of the random vectors (default 1)")
+    p.add_argument("--vectors", type=count_type(MAX_VECTORS), default=1_000_000, metavar="N",
+                   help=f"random vectors (default 1000000, at most {MAX_VECTORS})")  # fmt: skip
+    p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED, metavar="S",
+                   help=f"seed of the random vectors (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument(
         "--scalar-vectors",
-        type=int,
+        type=count_type(MAX_VECTORS),
         default=20_000,
         metavar="N",
         help="random vectors also run through the line-for-line scalar twin (default 20000; all go through the "

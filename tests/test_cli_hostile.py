@@ -1,0 +1,420 @@
+"""The CLI against hostile input: one line on stderr, an exit code from the table, nothing written, nothing run.
+
+Every case runs the real ``twmr`` entry point (``twmr.cli.main``, as the console script calls it) in its
+own process: a child forked from this one after the heavy imports (numpy, scipy, control, matplotlib) are
+done, so a case costs milliseconds instead of the 2 s an interpreter start with those imports costs.
+A few cases also run as a fresh ``python -m twmr.cli`` subprocess, to show the two agree.
+
+In the child, the entry points that start real work (a simulation, a HIL run, a firmware build, a guest
+boot, a campaign, a report) are replaced by a sentinel that exits ``WORK_STARTED``: a hostile value must be
+refused before any of them is reached. Each case runs in a fresh empty folder, which must stay empty, and
+must leave no new ``/tmp/twmr-*`` folder.
+
+``FUZZ_FOUND`` holds what the argv fuzzer at the end found; it runs as part of the table.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from twmr import cli
+from twmr.errors import EXIT_CODES
+
+REPO = Path(__file__).resolve().parents[1]
+#: Exit status of the child when it reached a work entry point (not in the exit-code table).
+WORK_STARTED = 97
+#: Per case: a refusal takes well under a second; anything slower started work the sentinels do not cover.
+CASE_TIMEOUT_S = 20
+
+#: Design TOML texts that must be refused, by what is wrong with them.
+BAD_DESIGNS: dict[str, str] = {
+    "not-toml": "[sampling\nts_s = 0.005\n",
+    "ts-string": '[sampling]\nts_s = "5ms"\n',
+    "ts-negative": "[sampling]\nts_s = -0.005\n",
+    "ts-zero": "[sampling]\nts_s = 0.0\n",
+    "ts-too-slow": "[sampling]\nts_s = 0.5\n",
+    "ts-nan": "[sampling]\nts_s = nan\n",
+    "unknown-section": "[sampler]\nts_s = 0.005\n",
+    "unknown-key": "[sliding]\netaa = 0.2\n",
+    "section-not-table": "sampling = 5\n",
+    "eta-negative": "[sliding]\neta = -0.2\n",
+    "eta-bool": "[sliding]\neta = true\n",
+    "k-zero": "[sliding]\nk = 0.0\n",
+    "delta-inf": "[sliding]\ndelta = inf\n",
+    "smoothing-unknown": '[sliding]\nsmoothing = "cubic"\n',
+    "smoothing-number": "[sliding]\nsmoothing = 3\n",
+    "sliding-string": '[sliding]\nenabled = "yes"\n',
+    "plant-unknown": '[plant]\npreset = "segway"\n',
+    "law-unknown": '[nominal]\nlaw = "mpc"\n',
+    "method-unknown": '[nominal]\nmethod = "tustin"\n',
+    "q-short": "[nominal]\nq = [1.0, 2.0]\n",
+    "q-not-list": "[nominal]\nq = 1.0\n",
+    "r-negative": "[nominal]\nr = [-2.0, 2.0]\n",
+    "poles-bad": '[nominal]\nlaw = "place"\npoles = [[1.0, 2.0, 3.0]]\n',
+    "word-bits-8": "[fixedpoint]\nword_bits = 8\n",
+    "margin-below-1": "[fixedpoint]\nmargin = 0.5\n",
+    "range-negative": "[ranges]\ntilt_rad = -1.0\n",
+    "range-unknown": "[ranges]\ntilt_deg = 1.0\n",
+    "format-float": "[formats]\ns = 1.5\n",
+    "format-huge": "[formats]\ns = 90\n",
+    "format-unknown": "[formats]\nspeed = 20\n",
+    "torque-limit-zero": "[actuator]\ntorque_limit_nm = 0.0\n",
+    "binary": "\x00\x01\x02\xff",
+}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One hostile command line: argv (``{design}`` = a bad design file, ``{file}`` = a junk file)."""
+
+    argv: tuple[str, ...]
+    design: str | None = None
+    exit_code: int = 2
+
+
+def _c(*argv: str, design: str | None = None, exit_code: int = 2) -> Case:
+    return Case(tuple(argv), design, exit_code)
+
+
+CASES: list[Case] = [
+    # the top level
+    _c("no-such-command"),
+    _c("--no-such-option"),
+    _c("design", "--json", "extra"),
+    # design
+    _c("design", "--plant", "segway"),
+    _c("design", "--eta", "-1"),
+    _c("design", "--eta", "nan"),
+    _c("design", "--eta", "abc"),
+    _c("design", "--k", "0"),
+    _c("design", "--delta", "inf"),
+    _c("design", "--q", "1,2"),
+    _c("design", "--r", "1,2,3"),
+    _c("design", "--q", ""),
+    _c("design", "--param", "mw_kg=-1"),
+    _c("design", "--param", "mw_kg=1e400"),
+    _c("design", "--param", "foo=1"),
+    _c("design", "--param", "mw_kg"),
+    _c("design", "--torque-limit", "0"),
+    _c("design", "--matched-bound", "-1"),
+    _c("design", "--nominal", "mpc"),
+    _c("design", "--smoothing", "cubic"),
+    _c("design", "--design", "missing.toml"),
+    _c("design", "--design", "."),
+    # simulate
+    _c("simulate", "no-such-scenario"),
+    _c("simulate", "case1-rates", "--duration", "1e9"),
+    _c("simulate", "case1-rates", "--duration", "0"),
+    _c("simulate", "case1-rates", "--duration", "-1"),
+    _c("simulate", "case1-rates", "--dt", "0"),
+    _c("simulate", "case1-rates", "--dt", "1e-12"),
+    _c("simulate", "case1-rates", "--dt", "100"),
+    _c("simulate", "case1-rates", "--x0", "2,0,0,0,0,0"),
+    _c("simulate", "case1-rates", "--x0", "1,2"),
+    _c("simulate", "case1-rates", "--plot", "missing/x.png"),
+    _c("simulate", "case1-rates", "--plot", "x.gif"),
+    _c("simulate", "case1-rates", "--plot", "x"),
+    _c("simulate", "case1-rates", "--plot", "."),
+    _c("simulate", "case1-rates", "--csv", "missing/x.csv"),
+    _c("simulate", "case1-rates", "--controller", "pid"),
+    _c("simulate", "case1-rates", "--plant", "segway"),
+    # hil (this kernel has no CAN: anything accepted would boot the guest)
+    _c("hil", "no-such-scenario"),
+    _c("hil", "case3-matched", "--duration", "0"),
+    _c("hil", "case3-matched", "--duration", "1e12"),
+    _c("hil", "case3-matched", "--duration", "nan"),
+    _c("hil", "case3-matched", "--timeout", "0"),
+    _c("hil", "case3-matched", "--log", "missing/x.log"),
+    _c("hil", "case3-matched", "--log", "x.txt"),
+    _c("hil", "case3-matched", "--csv", "missing/x.csv"),
+    _c("hil", "case3-matched", "--plot", "x.gif"),
+    _c("hil", "case3-matched", "--plot", "missing/x.png"),
+    _c("hil", "case3-matched", "--fault-events", "missing/e.jsonl", "--faults", "drop=0.1"),
+    _c("hil", "case3-matched", "--faults", "bogus"),
+    _c("hil", "case3-matched", "--faults", "drop=2"),
+    _c("hil", "case3-matched", "--faults", "drop=0.1", "--mode", "realtime"),
+    _c("hil", "case3-matched", "--seed", "abc"),
+    _c("hil", "case3-matched", "--seed", "-1"),
+    _c("hil", "case3-matched", "--mode", "fast"),
+    _c("hil", "case3-matched", "--plant", "segway"),
+    _c("hil", "case3-matched", "--design", "missing.toml"),
+    _c("hil", "case3-matched", "--design", "{design}", design="ts-string"),
+    _c("hil", "case3-matched", "--design", "{design}", "--no-firmware", design="unknown-key"),
+    _c("hil", "case3-matched", "--firmware", "missing-fw"),
+    _c("hil", "case3-matched", "--channel", "bad name"),
+    _c("hil", "case3-matched", "--bitrate", "0", "--interface", "slcan", "--channel", "/dev/ttyACM0"),
+    _c("hil", "case3-matched", "--bitrate", "500000"),
+    # faults
+    _c("faults", "--ts", "0"),
+    _c("faults", "--ts", "abc"),
+    _c("faults", "--ts", "100"),
+    _c("faults", "--duration", "0"),
+    _c("faults", "--duration", "1e9"),
+    _c("faults", "--scenarios", "no-such-scenario"),
+    _c("faults", "--specs", "bogus"),
+    _c("faults", "--markdown", "missing/x.md"),
+    _c("faults", "--markdown", "x.txt"),
+    _c("faults", "--no-matrix"),
+    _c("faults", "--seed", "x"),
+    # compare
+    _c("compare", "--out", "{file}"),
+    _c("compare", "--jobs", "0"),
+    _c("compare", "--jobs", "1.5"),
+    _c("compare", "--ts", "0"),
+    _c("compare", "--ts", "100"),
+    _c("compare", "--ts-grid", ","),
+    _c("compare", "--word-grid", "7"),
+    _c("compare", "--word-grid", "a"),
+    _c("compare", "--scenarios", "no-such-scenario"),
+    _c("compare", "--design", "missing.toml"),
+    _c("compare", "--map-eta", "-1"),
+    _c("compare", "--plant", "segway"),
+    # verify and pil
+    _c("verify", "--vectors", "-1"),
+    _c("verify", "--vectors", "1000000000000"),
+    _c("verify", "--vectors", "abc"),
+    _c("verify", "--scenario", "no-such-scenario"),
+    _c("verify", "--design", "{design}", design="word-bits-8"),
+    _c("verify", "--seed", "abc"),
+    _c("pil", "--vectors", "-1"),
+    _c("pil", "--vectors", "1000000000000"),
+    _c("pil", "--repeat", "-1"),
+    _c("pil", "--repeat", "100000000"),
+    _c("pil", "--scenario", "no-such-scenario"),
+    _c("pil", "--max-instructions", "abc"),
+    _c("pil", "--design", "missing.toml"),
+    # codegen
+    _c("codegen", "--check", "--design", "missing.toml"),
+    _c("codegen", "--out", "missing/dir"),
+    _c("codegen", "--out", "{file}"),
+    # replay (the log's own contents are the replay module's; here the command line)
+    _c("replay", "missing.log"),
+    _c("replay", "."),
+    _c("replay", "{file}", "--scenario", "no-such-scenario"),
+    _c("replay", "{file}", "--design", "missing.toml"),
+    # flash
+    _c("flash", "missing.elf", "--dry-run", exit_code=6),
+    _c("flash", "{file}", "--dry-run", exit_code=6),
+    _c("flash", "--baud", "0", "--dry-run"),
+    _c("flash", "--probe", "jlink"),
+]
+# Every bad design file through the command that only reads and checks it.
+CASES += [_c("codegen", "--check", "--design", "{design}", design=name) for name in BAD_DESIGNS]
+
+#: What the argv fuzzer below found (each was a traceback, a second stderr line or work started).
+FUZZ_FOUND: list[Case] = [
+    _c("compare", "--jobs", "1e12"),  # was accepted: a worker pool of 10^12 processes
+    _c("pil", "--max-instructions", "nan"),  # was accepted: a limit that never fails
+    _c("simulate", "case1-rates", "--csv", "x.gif"),  # was accepted: a CSV named .gif
+    _c("simulate", "case1-rates", "--csv", "abc"),
+    _c("hil", "case3-matched", "--timeout", "9" * 40),  # was accepted: a wait that overflows the clock
+]
+
+
+def _sentinel(*_: object, **__: object) -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(WORK_STARTED)
+
+
+#: (module, attribute) of every entry point that starts real work.
+WORK_ENTRY_POINTS = (
+    ("twmr.commands.simulate", "compare"),
+    ("twmr.commands.hil", "run_hil"),
+    ("twmr.commands.hil", "firmware_for"),
+    ("twmr.commands.compare", "run_compare"),
+    ("twmr.commands.verify", "verify"),
+    ("twmr.commands.pil", "pil"),
+    ("twmr.commands.replay", "replay"),
+    ("twmr.faults", "prepare"),
+    ("twmr.faults", "run_matrix"),
+    ("twmr.faults", "search_limits"),
+    ("twmr.faults", "controller_delay_limit"),
+    ("twmr.guest", "run_command_in_guest"),
+    ("twmr.vm", "run_in_guest"),
+    ("twmr.vm", "ensure_installed"),
+    ("twmr.flash", "run_flash"),
+)
+
+
+def _preload() -> None:
+    import importlib
+
+    for mod, _ in WORK_ENTRY_POINTS:
+        importlib.import_module(mod)
+    import twmr.plots  # noqa: F401  (matplotlib: the plot-suffix checks load it)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    code: int
+    stdout: str
+    stderr: str
+
+
+def run_forked(argv: list[str], cwd: Path) -> Outcome:
+    """``twmr ARGV`` in a forked child with the work entry points replaced by the sentinel."""
+    out_r, out_w = os.pipe()
+    err_r, err_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        code = 1
+        try:
+            os.dup2(out_w, 1)
+            os.dup2(err_w, 2)
+            sys.stdout = io.TextIOWrapper(os.fdopen(1, "wb", closefd=False), write_through=True)
+            sys.stderr = io.TextIOWrapper(os.fdopen(2, "wb", closefd=False), write_through=True)
+            sys.argv = ["twmr", *argv]
+            os.chdir(cwd)
+            signal.alarm(CASE_TIMEOUT_S)
+            import importlib
+
+            for mod, attr in WORK_ENTRY_POINTS:
+                setattr(importlib.import_module(mod), attr, _sentinel)
+            try:
+                code = cli.main(argv)
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+            except BaseException:  # what the interpreter would do with an uncaught exception
+                traceback.print_exc()
+                code = 1
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    os.close(out_w)
+    os.close(err_w)
+    with os.fdopen(out_r, "rb") as fo, os.fdopen(err_r, "rb") as fe:
+        # stderr of a refusal is one line, far below a pipe buffer: read it after stdout.
+        stdout = fo.read().decode(errors="replace")
+        stderr = fe.read().decode(errors="replace")
+    _, status = os.waitpid(pid, 0)
+    code = os.waitstatus_to_exitcode(status)
+    return Outcome(code, stdout, stderr)
+
+
+def _materialise(case: Case, cwd: Path, scratch: Path) -> list[str]:
+    """The case's argv with ``{design}`` / ``{file}`` pointing to files in ``scratch`` (outside ``cwd``)."""
+    design = scratch / f"{case.design or 'none'}.toml"
+    if case.design is not None:
+        design.write_text(BAD_DESIGNS[case.design])
+    junk = scratch / "junk.bin"
+    junk.write_bytes(b"\x7fELF not really\n" * 4)
+    return [a.replace("{design}", str(design)).replace("{file}", str(junk)) for a in case.argv]
+
+
+def _tree(path: Path) -> list[str]:
+    return sorted(str(p.relative_to(path)) for p in path.rglob("*"))
+
+
+def _twmr_tmp() -> set[str]:
+    return {p.name for p in Path(tempfile.gettempdir()).glob("twmr-*")}
+
+
+def check_refused(outcome: Outcome, case: Case, cwd: Path) -> None:
+    """The contract for hostile input."""
+    what = f"twmr {' '.join(case.argv)} -> exit {outcome.code}\nstderr: {outcome.stderr}"
+    assert outcome.code != WORK_STARTED, f"work started before the input was refused: {what}"
+    assert "Traceback" not in outcome.stderr, what
+    assert outcome.code in EXIT_CODES and outcome.code != 0, what
+    assert outcome.code == case.exit_code, what
+    lines = outcome.stderr.strip().splitlines()
+    assert len(lines) == 1, f"expected exactly one stderr line: {what}"
+    assert lines[0].startswith("twmr: error: "), what
+    assert _tree(cwd) == [], f"files were created: {_tree(cwd)}: {what}"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _heavy_imports_once() -> None:
+    _preload()
+
+
+def _case_id(c: Case) -> str:
+    return " ".join(c.argv)[:70] + (f" [{c.design}]" if c.design else "")
+
+
+@pytest.mark.parametrize("case", CASES + FUZZ_FOUND, ids=_case_id)
+def test_hostile_input_is_refused_in_one_line_before_any_work(case: Case, tmp_path: Path) -> None:
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    before = _twmr_tmp()
+    outcome = run_forked(_materialise(case, cwd, scratch), cwd)
+    check_refused(outcome, case, cwd)
+    assert _twmr_tmp() <= before, f"left temp folders: {_twmr_tmp() - before}"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "case1-rates", "--duration", "1e9"],
+        ["hil", "case3-matched", "--log", "missing/x.log"],
+        ["design", "--no-such-option"],
+    ],
+)
+def test_a_fresh_interpreter_refuses_the_same_way(argv: list[str], tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO / "host")}
+    r = subprocess.run([sys.executable, "-m", "twmr.cli", *argv], cwd=tmp_path, capture_output=True, text=True,
+                       env=env, timeout=120, check=False)  # fmt: skip
+    check_refused(Outcome(r.returncode, r.stdout, r.stderr), Case(tuple(argv)), tmp_path)
+
+
+# ---- the argv fuzzer ---------------------------------------------------------------------------------
+
+_HOSTILE_VALUES = (
+    "", "-1", "0", "nan", "inf", "-inf", "1e309", "1e12", "abc", "1,2", ",", "x.gif", "missing/x.png",
+    "missing/x.log", ".", "..", "/", "\u00e9\u00e8", "--", "-", "0x10", "1_000", " 5", "9" * 40,
+)  # fmt: skip
+_COMMAND_OPTIONS: dict[str, tuple[str, ...]] = {
+    "design": ("--plant", "--param", "--eta", "--k", "--delta", "--q", "--r", "--matched-bound", "--rho",
+               "--torque-limit", "--design"),
+    "simulate": ("--plant", "--duration", "--dt", "--x0", "--plot", "--csv", "--controller", "--eta"),
+    "hil": ("--duration", "--timeout", "--log", "--csv", "--plot", "--faults", "--seed", "--design", "--plant",
+            "--bitrate", "--channel"),
+    "faults": ("--ts", "--duration", "--seed", "--scenarios", "--specs", "--markdown"),
+    "compare": ("--jobs", "--ts", "--ts-grid", "--word-grid", "--s-frac-grid", "--map-eta", "--map-amplitude",
+                "--scenarios", "--design"),
+    "verify": ("--vectors", "--seed", "--scalar-vectors", "--scenario", "--design"),
+    "pil": ("--vectors", "--seed", "--repeat", "--scenario", "--max-instructions", "--design"),
+}  # fmt: skip
+_POSITIONAL = {"simulate": "case1-rates", "hil": "case3-matched"}
+
+
+@st.composite
+def hostile_argv(draw: st.DrawFn) -> list[str]:
+    command = draw(st.sampled_from(sorted(_COMMAND_OPTIONS)))
+    argv = [command] + ([_POSITIONAL[command]] if command in _POSITIONAL else [])
+    n = draw(st.integers(1, 3))
+    for _ in range(n):
+        argv += [draw(st.sampled_from(_COMMAND_OPTIONS[command])), draw(st.sampled_from(_HOSTILE_VALUES))]
+    return argv
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+@given(argv=hostile_argv())
+def test_fuzzed_argv_is_refused_in_one_line_or_accepted_without_a_traceback(argv: list[str]) -> None:
+    with tempfile.TemporaryDirectory(prefix="hostile-") as d:
+        cwd = Path(d)
+        outcome = run_forked(argv, cwd)
+        what = f"twmr {' '.join(argv)} -> exit {outcome.code}\nstderr: {outcome.stderr}"
+        assert "Traceback" not in outcome.stderr, what
+        if outcome.code == WORK_STARTED:
+            return  # every value was acceptable: the command got as far as its work
+        assert outcome.code in EXIT_CODES, what
+        if outcome.code != 0:
+            lines = outcome.stderr.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("twmr: error: "), what
+        assert _tree(cwd) == [], what
