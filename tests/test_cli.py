@@ -288,3 +288,26 @@ def test_help_examples_name_only_existing_scenarios() -> None:
         text = f"{sp.description}\n{sp.epilog}"  # the raw examples (option help is wrapped at hyphens)
         for found in re.findall(r"\b(case\d-[a-z0-9-]+|setpoint-[a-z]+)\b", text):
             assert found in SCENARIOS, f"twmr {name} --help names unknown scenario {found!r}"
+
+
+def test_design_file_shows_what_the_firmware_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--design", "design/default.toml"]) == 0
+    out = capsys.readouterr().out
+    assert "K at Ts = 5 ms" in out
+    assert "continuous bound (eq. 4.45): eta >= 0.3458" in out
+    assert "sampled limit: eta < delta (2/Ts - k) = 1.985" in out
+    assert "s               2^-28" in out  # the fixed-point format of s
+
+
+def test_design_file_json_has_both_eta_bounds_and_the_formats(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--design", "design/default.toml", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["eta_bounds"]["sampled_limit"] == pytest.approx(0.005 * (2 / 0.005 - 3))
+    assert rep["eta_bounds"]["continuous_eq_4_45"] == pytest.approx(0.3458, abs=1e-4)
+    assert rep["fixed_point"]["signals"]["s"]["frac_bits"] == 28
+    assert len(rep["K_discrete"]) == 2 and len(rep["K_discrete"][0]) == 6
+
+
+def test_design_file_refuses_options_it_would_ignore(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--design", "design/default.toml", "--eta", "1"]) == 2
+    _one_error_line(capsys.readouterr().err, contains="drop --eta")

@@ -9,15 +9,20 @@ writes the guest keeps), and the host prints them.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 import tempfile
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from . import vm
 from .errors import HilError
+
+#: Set to 1 in the guest by ``run_command_in_guest``: the host streams the command's stderr to its terminal.
+PROGRESS_ENV = "TWMR_PROGRESS"
 
 
 def needs_vm(choice: str, interface: str, channel: str) -> bool:
@@ -57,44 +62,108 @@ def strip_options(argv: Iterable[str], names: Iterable[str]) -> list[str]:
     return out
 
 
+#: What the boot estimate printed before a guest run is based on (hil/vm/README.md, bench/bench_hil.py).
+BOOT_ESTIMATE = (
+    "boot measured at ~15 s (QEMU TCG, 1 vCPU, 2-core host); Python in the guest runs 10-20x slower than here"
+)
+
+
+class _Relay:
+    """Writes the guest command's streamed stderr to ours: progress bars as they are on a terminal, lines otherwise.
+
+    ``twmr: error:`` lines are held back: the caller reports the guest's failure once, at the end.
+    """
+
+    #: Off a terminal (CI logs), a bar's latest frame becomes a line at most this often.
+    LINE_EVERY_S = 15.0
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.partial = ""
+        self.last_line = time.monotonic()
+
+    def __call__(self, text: str) -> None:
+        self.partial += text
+        *lines, self.partial = self.partial.split("\n")
+        for ln in lines:
+            if ln.rsplit("\r", 1)[-1].startswith("twmr: error:"):
+                continue
+            # On a terminal the bar's carriage returns redraw in place; elsewhere keep the last frame only.
+            sys.stderr.write((ln if self.tty else ln.rsplit("\r", 1)[-1]) + "\n")
+        if self.tty and "\r" in self.partial:  # a bar being redrawn: pass its frames on as they come
+            sys.stderr.write(self.partial)
+            self.partial = ""
+        elif "\r" in self.partial and time.monotonic() - self.last_line >= self.LINE_EVERY_S:
+            *frames, rest = self.partial.split("\r")
+            frame = next((f.strip() for f in reversed(frames) if f.strip()), "")
+            if frame:
+                sys.stderr.write(f"twmr: {frame}\n")
+                self.last_line = time.monotonic()
+            self.partial = "\r" + rest
+        sys.stderr.flush()
+
+
+def _copy_atomically(src: Path, dest: Path) -> None:
+    """``src`` to ``dest`` through a temp name in dest's folder: an interruption never leaves half a file."""
+    tmp = dest.with_name(f".{dest.name}.twmr-tmp")
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def run_command_in_guest(
     command: str, argv: list[str], outputs: Mapping[str, Path | None], *, timeout_s: float = 1800.0
 ) -> dict[str, Any]:
     """Run ``twmr COMMAND ARGV`` in the guest and return its JSON result; copy ``outputs`` back.
 
     ``outputs`` maps an output option (e.g. ``--log``) to the file the user asked for (or None);
-    the guest writes it into the shared folder, this copies it to the asked path. ``argv`` must not
-    contain ``--vm``, ``--result-file`` or the output options (see ``strip_options``).
+    the guest writes it into the shared folder, this copies it to the asked path (the command checked
+    its folder before). ``argv`` must not contain ``--vm``, ``--result-file`` or the output options
+    (see ``strip_options``). The guest command's progress (stderr) streams to ours while it runs; the
+    shared folder is removed however this ends (Ctrl-C included).
     """
     try:
         vm.ensure_installed()
     except vm.VmError as exc:
         raise HilError(f"cannot prepare the vcan guest: {exc}") from exc
-    out = Path(tempfile.mkdtemp(prefix=f"twmr-{command}-"))
-    result = out / "r.json"
-    guest_argv = [sys.executable, "-m", "twmr.cli", command, *argv, "--vm", "never", "--result-file", str(result)]
-    shared: dict[str, Path] = {}
-    for opt, value in outputs.items():
-        if value is not None:
-            shared[opt] = out / f"{opt.strip('-')}{value.suffix}"
-            guest_argv += [opt, str(shared[opt])]
-    print("twmr: this kernel has no CAN support; running inside the vcan guest kernel (boot ~15 s)", file=sys.stderr)
-    try:
-        r = vm.run_in_guest(guest_argv, rwdirs=[out], timeout_s=timeout_s, capture=True)
-    except vm.VmError as exc:
-        raise HilError(str(exc)) from exc
-    if not result.exists():
-        lines = [ln for ln in (r.stderr or "").splitlines() if ln.startswith("twmr:")]
-        msg = lines[-1].removeprefix("twmr: error: ") if lines else f"guest run failed with status {r.returncode}"
-        raise HilError(msg)
-    for opt, path in shared.items():
-        dest = outputs[opt]
-        assert dest is not None
-        shutil.copyfile(path, dest)  # the command checked that dest's folder exists before the guest booted
-    report: dict[str, Any] = json.loads(result.read_text())
+    with tempfile.TemporaryDirectory(prefix=f"twmr-{command}-") as tmp:
+        out = Path(tmp)
+        result = out / "r.json"
+        guest_argv = [sys.executable, "-m", "twmr.cli", command, *argv, "--vm", "never", "--result-file", str(result)]
+        shared: dict[str, Path] = {}
+        for opt, value in outputs.items():
+            if value is not None:
+                shared[opt] = out / f"{opt.strip('-')}{value.suffix}"
+                guest_argv += [opt, str(shared[opt])]
+        print(f"twmr: this kernel has no CAN support; running inside the vcan guest kernel ({BOOT_ESTIMATE})",
+              file=sys.stderr)  # fmt: skip
+        env = {
+            PROGRESS_ENV: "1",
+            "TQDM_MININTERVAL": "2",  # a bar frame every 2 s is enough through 9p
+            "TWMR_VM_ENV": " ".join(filter(None, (os.environ.get("TWMR_VM_ENV"), "TQDM_MININTERVAL"))),
+        }
+        try:
+            r = vm.run_in_guest(guest_argv, rwdirs=[out], timeout_s=timeout_s, env=env, progress=_Relay())
+        except vm.VmError as exc:
+            raise HilError(str(exc)) from exc
+        if not result.exists():
+            lines = [ln for ln in (r.stderr or "").splitlines() if ln.startswith("twmr:")]
+            msg = lines[-1].removeprefix("twmr: error: ") if lines else f"guest run failed with status {r.returncode}"
+            raise HilError(msg)
+        for opt, path in shared.items():
+            dest = outputs[opt]
+            assert dest is not None
+            _copy_atomically(path, dest)
+        report: dict[str, Any] = json.loads(result.read_text())
     report.setdefault("_guest_returncode", r.returncode)
     for ln in (r.stderr or "").splitlines():
         if r.returncode != 0 and ln.startswith("twmr: error:"):
             print(ln, file=sys.stderr)  # what the guest's command said about its non-zero status
-    shutil.rmtree(out, ignore_errors=True)
     return report
+
+
+def progress_wanted() -> bool:
+    """Whether a command shows progress on stderr: a terminal, or a guest run whose host streams it."""
+    return sys.stderr.isatty() or os.environ.get(PROGRESS_ENV) == "1"

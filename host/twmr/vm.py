@@ -9,7 +9,9 @@ import socket
 import subprocess
 import sys
 import sysconfig
-from collections.abc import Mapping, Sequence
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 __all__ = [
@@ -143,6 +145,7 @@ def run_in_guest(
     env: Mapping[str, str] | None = None,
     capture: bool = True,
     check_vm: bool = True,
+    progress: Callable[[str], None] | None = None,
 ) -> subprocess.CompletedProcess[str]:
     """Run `argv` in a fresh guest with vcan0/vcan1 up; return its result.
 
@@ -152,6 +155,10 @@ def run_in_guest(
     and output come back in the CompletedProcess. With `check_vm`, a guest
     that never reported an exit status (boot failure, timeout) raises
     VmError instead of returning GUEST_FAILED.
+
+    With ``progress``, the command's stderr is streamed while the guest runs: ``progress`` gets every
+    chunk the command writes to it (its progress lines and bars, as written), plus one line when the
+    guest has booted and the command starts. The CompletedProcess then holds the same output as without.
     """
     if not argv:
         raise ValueError("run_in_guest: empty argv")
@@ -163,6 +170,8 @@ def run_in_guest(
     cmd += ["--memory", memory, "--timeout", f"{timeout_s:g}"]
     if cpus is not None:
         cmd += ["--cpus", str(cpus)]
+    if progress is not None:
+        return _run_streaming([*cmd, "--", *argv], timeout_s, cwd, _vm_env(env), check_vm, progress)
     cmd += ["--", *argv]
     try:
         r = subprocess.run(
@@ -183,6 +192,82 @@ def run_in_guest(
                 "the guest VM did not run the command to completion"
                 + (":\n" + _tail(err) if err else " (see the messages above)")
             )
+    return r
+
+
+def _boot_line(results: Path, t0: float) -> str | None:
+    """One line once the guest stage has started the command (from the script's timing file), else None."""
+    try:
+        timing = dict(
+            ln.split("=", 1) for ln in (results / "timing").read_text().splitlines() if "=" in ln
+        )
+    except OSError:
+        return None
+    if "cmd_start_uptime" not in timing:
+        return None
+    up = float(timing["cmd_start_uptime"])
+    return (
+        f"twmr: guest booted and set up vcan in {time.monotonic() - t0:.1f} s "
+        f"(guest uptime {up:.1f} s); the command runs now\n"
+    )
+
+
+def _run_streaming(
+    cmd: list[str],
+    timeout_s: float,
+    cwd: Path | None,
+    env: dict[str, str],
+    check_vm: bool,
+    progress: Callable[[str], None],
+) -> subprocess.CompletedProcess[str]:
+    """run_in_guest with ``--results`` in a temp folder whose ``stderr`` file is tailed while the guest runs."""
+    with tempfile.TemporaryDirectory(prefix="twmr-vm-") as tmp:
+        work = Path(tmp)
+        results = work / "results"
+        full = [*cmd[:2], "--results", str(results), *cmd[2:]]
+        out_path, err_path = work / "launcher.out", work / "launcher.err"
+        t0 = time.monotonic()
+        with out_path.open("wb") as out_f, err_path.open("wb") as err_f:
+            proc = subprocess.Popen(full, cwd=cwd, env=env, stdout=out_f, stderr=err_f)
+            offset = 0
+            booted = False
+            try:
+                while True:
+                    done = proc.poll() is not None
+                    if not booted:
+                        line = _boot_line(results, t0)
+                        if line is not None:
+                            booted = True
+                            progress(line)
+                    try:
+                        with (results / "stderr").open("rb") as f:
+                            f.seek(offset)
+                            chunk = f.read()
+                    except OSError:
+                        chunk = b""
+                    if chunk:
+                        offset += len(chunk)
+                        progress(chunk.decode(errors="replace"))
+                    if done:
+                        break
+                    if time.monotonic() - t0 > timeout_s + 60.0:
+                        proc.terminate()
+                        proc.wait(timeout=30)
+                        raise VmError(f"run-in-guest.sh did not return within {timeout_s + 60:g} s")
+                    time.sleep(0.25)
+            except BaseException:
+                if proc.poll() is None:  # Ctrl-C or a timeout: the script stops the guest on TERM
+                    proc.terminate()
+                    try:
+                        proc.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                raise
+        r = subprocess.CompletedProcess(
+            full, proc.returncode, out_path.read_text(errors="replace"), err_path.read_text(errors="replace")
+        )
+    if check_vm and r.returncode == GUEST_FAILED and _MARKER in (r.stderr or ""):
+        raise VmError("the guest VM did not run the command to completion:\n" + _tail(r.stderr))
     return r
 
 

@@ -7,9 +7,11 @@ exit 2) instead of argparse's usage dump, so the messages name the option.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import warnings
+from collections.abc import Iterable, Iterator
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
@@ -115,6 +117,27 @@ def check_input_file(option: str, path: Path, suffixes: tuple[str, ...] | None =
         raise UsageError(f"{option} {str(path)!r}: not readable")
     if suffixes is not None and path.suffix.lower() not in suffixes:
         raise UsageError(f"{option} {str(path)!r}: expected a file ending in {', '.join(suffixes)}")
+
+
+@contextlib.contextmanager
+def atomic_output(path: Path) -> Iterator[Path]:
+    """A temp name beside ``path`` (same suffix) to write; renamed onto ``path`` only when the block succeeds.
+
+    Ctrl-C or an error mid-write leaves neither half a file nor the temp file.
+    """
+    tmp = path.with_name(f".{path.stem}.twmr-tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def print_written(paths: Iterable[Path | str | None]) -> None:
+    """The closing lines of a command that wrote files: one ``wrote: PATH`` each."""
+    for p in paths:
+        if p is not None:
+            print(f"wrote: {p}")
 
 
 def check_output_file(option: str, path: Path, suffixes: tuple[str, ...] | None = None) -> None:

@@ -5,10 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 
 from ..design import SMOOTHINGS, OismcDesign
+from ..designfile import DesignFile, load_design
+from ..discrete import DiscreteDesign
+from ..errors import UsageError
+from ..fixedpoint import fixed_point_design
 from ..model import STATE_NAMES
 from ._common import add_design_options, add_plant_options, build_plant, design_kwargs, make_design
 
@@ -29,6 +34,11 @@ examples:
   twmr design                                   # eq. 5.1 plant, eq. 5.4 gain
   twmr design --plant table-5.1 --eta auto      # physical plant, eta from eq. 4.45
   twmr design --nominal place --json            # case 4 pole placement, machine-readable
+  twmr design --design design/default.toml      # what the firmware runs: K at Ts, formats, both eta bounds
+
+defaults: the plant 'thesis-eq-5.1' (the printed matrices, so that K reproduces eq. 5.4) and the
+thesis gains, continuous. 'hil', 'compare', 'codegen' and the firmware run design/default.toml
+instead: the 'table-5.1' robot, discrete at 5 ms. '--design design/default.toml' shows that one.
 """
 
 
@@ -42,8 +52,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_plant_options(p)
     add_design_options(p)
+    p.add_argument(
+        "--design",
+        type=Path,
+        metavar="FILE.toml",
+        help="show what the firmware runs for this design file (e.g. design/default.toml): the discrete gains "
+        "at its Ts, the fixed-point formats, the eq. 4.45 bound and the sampled limit on eta. The file fixes "
+        "the plant and the gains: the options above are then refused",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(func=run)
+    p.set_defaults(parser_defaults={a.dest: a.default for a in p._actions
+                                    if a.dest not in ("help", "design", "json") and a.option_strings})  # fmt: skip
 
 
 def eigen_list(values: np.ndarray) -> list[dict[str, float]]:
@@ -80,7 +100,100 @@ def _format_eig(v: complex) -> str:
     return f"{v.real:.4f}{v.imag:+.4f}j"
 
 
+def _explicit_options(args: argparse.Namespace, parser_defaults: dict[str, object]) -> list[str]:
+    return [f"--{k.replace('_', '-')}" for k, v in parser_defaults.items() if getattr(args, k, v) != v]
+
+
+def sampled_eta_limit(dd: DiscreteDesign) -> float:
+    """The largest eta for which the sampled relay still contracts s near s = 0 (``reaching_gain < 2``).
+
+    ``DiscreteDesign.reaching_gain`` is ``||G Gam M|| (k + eta/delta)`` with ``||G Gam M|| = Ts``, so the
+    limit is ``delta (2 / ||G Gam M|| - k)``: eta < delta (2/Ts - k), 1.99 at the default 5 ms.
+    """
+    d = dd.cont
+    lin = d.k_s + d.eta / d.delta
+    norm = dd.reaching_gain() / lin
+    return d.delta * (2.0 / norm - d.k_s)
+
+
+def firmware_report(df: DesignFile) -> dict[str, object]:
+    """What ``twmr design --design F.toml --json`` prints: the design as the firmware runs it."""
+    fpd = fixed_point_design(df)
+    dd = fpd.dd
+    limit = sampled_eta_limit(dd)
+    cont = dd.cont
+    return {
+        "design_file": df.source,
+        "sha256": df.sha256(),
+        "plant": cont.plant.to_dict(),
+        "ts_s": dd.ts_s,
+        "nominal": cont.nominal,
+        "method": dd.method,
+        "lqr_weights": dd.lqr_weights,
+        "K_discrete": dd.k.tolist(),
+        "G": dd.g.tolist(),
+        "discrete_closed_loop_eigenvalues": eigen_list(dd.closed_loop_eigenvalues()),
+        "spectral_radius": dd.spectral_radius(),
+        "sliding": {"eta": cont.eta, "k": cont.k_s, "delta": cont.delta, "smoothing": cont.smoothing},
+        "torque_limit_nm": cont.torque_limit_nm,
+        "eta_bounds": {
+            "continuous_eq_4_45": cont.eta_bound,
+            "declared": {"matched": cont.bounds.matched, "unmatched": cont.bounds.unmatched, "rho": cont.bounds.rho},
+            "sampled_limit": limit,
+            "sampled_limit_rule": "eta < delta (2 / Ts - k): beyond it the sampled relay overshoots s = 0 and chatters",
+            "eta_satisfies_eq_4_45": cont.eta >= cont.eta_bound,
+            "eta_below_sampled_limit": cont.eta < limit,
+        },
+        "fixed_point": fpd.to_dict(),
+    }
+
+
+def _run_design_file(args: argparse.Namespace, parser_defaults: dict[str, object]) -> int:
+    given = _explicit_options(args, parser_defaults)
+    if given:
+        raise UsageError(f"--design {args.design} fixes the plant and the gains; drop {', '.join(given)}")
+    df = load_design(args.design)
+    rep = firmware_report(df)
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0
+    fpd = fixed_point_design(df)
+    dd = fpd.dd
+    cont = dd.cont
+    b = rep["eta_bounds"]
+    assert isinstance(b, dict)
+    print(f"design file: {df.source} (sha256 {df.sha256()[:16]}): what the firmware runs")
+    print(f"plant preset: {cont.plant.name} ({cont.plant.description})")
+    print(f"sampling: Ts = {dd.ts_s * 1e3:g} ms; nominal: {cont.nominal} ({dd.method}, LQR weights {dd.lqr_weights})")
+    print(_matrix(f"K at Ts = {dd.ts_s * 1e3:g} ms", dd.k))
+    print(_matrix("G", dd.g))
+    print(f"discrete closed loop: spectral radius of Phi - Gam K = {dd.spectral_radius():.6f} (< 1: stable)")
+    print(f"eta = {cont.eta:g}, k = {cont.k_s:g}, delta = {cont.delta:g}, smoothing = {cont.smoothing}; "
+          f"torque limit +-{cont.torque_limit_nm:g} N*m")  # fmt: skip
+    ok45 = "meets" if b["eta_satisfies_eq_4_45"] else "is below"
+    okts = "below" if b["eta_below_sampled_limit"] else "ABOVE"
+    print(f"  continuous bound (eq. 4.45): eta >= {b['continuous_eq_4_45']:.4g} "
+          f"(|xi| <= {cont.bounds.matched:.4g}, |f_u| <= {cont.bounds.unmatched:.4g}, rho = {cont.bounds.rho:g}): "
+          f"eta {ok45} it")  # fmt: skip
+    print(f"  sampled limit: eta < delta (2/Ts - k) = {b['sampled_limit']:.4g}: eta is {okts} it "
+          "(docs/compare.md: the robustness map shows both)")  # fmt: skip
+    print(f"fixed point: {fpd.word_bits}-bit words, {fpd.acc_bits}-bit accumulators; "
+          "signal formats (value = raw * 2^-frac):")  # fmt: skip
+    for sig in fpd.signals.values():
+        how = "pinned" if sig.pinned else ("derived range" if sig.derived else "declared range")
+        print(f"  {sig.name:<15} 2^-{sig.frac:<3} LSB {sig.lsb:.3g} {sig.unit}, max {sig.max_value:.4g}, "
+              f"range {sig.range:.4g} ({how})")  # fmt: skip
+    worst = max(fpd.maps.values(), key=lambda m: m.quantisation_error_lsb() * 2.0**-m.out_frac)
+    err = worst.quantisation_error_lsb()
+    unit = fpd.signals[worst.out.split("[")[0]].unit
+    print(f"gain quantisation: worst map {worst.name} -> {worst.out}: {err:.3g} LSB = {err * 2.0**-worst.out_frac:.3g} "
+          f"{unit} over the declared ranges ('twmr codegen --json' lists every map)")  # fmt: skip
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.design is not None:
+        return _run_design_file(args, args.parser_defaults)
     pl = build_plant(args)
     kwargs = design_kwargs(args)
     nominal = args.nominal or "lqr"

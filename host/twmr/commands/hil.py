@@ -22,10 +22,12 @@ from ..vm import _check_channel
 from ._common import (
     DEFAULT_SEED,
     MAX_DURATION_S,
+    atomic_output,
     check_input_file,
     check_output_file,
     duration_type,
     positive_seconds_type,
+    print_written,
     seed_type,
 )
 
@@ -103,11 +105,17 @@ def _in_guest(args: argparse.Namespace, argv: list[str]) -> int:
     """Re-run this command inside the guest; outputs come back through a shared folder."""
     outputs = {opt: getattr(args, opt[2:].replace("-", "_")) for opt in _OUTPUTS}
     report = guest.run_command_in_guest("hil", argv, outputs)
+    _print_report(args, report, [p for p in outputs.values() if p is not None])
+    return _status(report)
+
+
+def _print_report(args: argparse.Namespace, report: dict, written: list[Path]) -> None:
+    """The table (or JSON, with ``files``), then the paths of what this run wrote."""
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps({**report, "files": [str(p) for p in written]}, indent=2))
     else:
         print(_table(report))
-    return _status(report)
+        print_written(written)
 
 
 def _status(report: dict) -> int:
@@ -235,9 +243,13 @@ def run(args: argparse.Namespace) -> int:
     if _needs_vm(args):
         if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
             # Build on the host: a compiler inside the emulated guest is slow.
-            firmware_for(scenario_design(df, scenario(args.scenario)))
+            print(f"twmr: firmware: building (or reusing) the build of {df.source}", file=sys.stderr)
+            print(f"twmr: firmware: {firmware_for(scenario_design(df, scenario(args.scenario)))}", file=sys.stderr)
         argv = [a for a in sys.argv[2:]] if sys.argv[1:2] == ["hil"] else _rebuild_argv(args)
         return _in_guest(args, _strip_vm(argv))
+    if guest.progress_wanted():
+        dur = f"{args.duration:g} s" if args.duration else f"{scenario(args.scenario).duration_s:g} s (the scenario's)"
+        print(f"twmr: hil {args.scenario}: {dur} {args.mode} over {args.interface}:{args.channel}", file=sys.stderr)
     res = run_hil(
         args.scenario,
         plant_preset=args.plant,
@@ -249,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         timeout_s=args.timeout,
         log_path=args.log,
-        progress=sys.stderr.isatty() and not args.json,
+        progress=guest.progress_wanted(),
         faults=args.faults,
         seed=args.seed,
         events_path=args.fault_events,
@@ -257,17 +269,22 @@ def run(args: argparse.Namespace) -> int:
     )
     report = _report(res)
     if args.csv is not None:
-        res.sim.write_csv(args.csv)
+        with atomic_output(args.csv) as tmp:
+            res.sim.write_csv(tmp)
     if args.plot is not None:
         from ..plots import save_comparison
 
-        save_comparison([res.sim], args.plot, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")
+        with atomic_output(args.plot) as tmp:
+            save_comparison([res.sim], tmp, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")
     if args.result_file is not None:
         args.result_file.write_text(json.dumps(report))
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(_table(report))
+        return _status_line(res, report)  # the host prints the report and the paths
+    written = [p for p in (args.log, args.csv, args.plot, args.fault_events) if p is not None]
+    _print_report(args, report, written)
+    return _status_line(res, report)
+
+
+def _status_line(res: HilResult, report: dict) -> int:
     if res.mismatches:
         what = "firmware frames differ from the model" if res.faults else "torque frames differ from the twin"
         print(f"twmr: error: {res.mismatches} {what} (first: step {res.mismatch_examples[0].step})",
