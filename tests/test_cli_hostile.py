@@ -158,6 +158,8 @@ CASES: list[Case] = [
     _c("hil", "case3-matched", "--bitrate", "500000"),
     # faults
     _c("faults", "--ts", "0"),
+    _c("faults", "--ts-ms", "0"),
+    _c("faults", "--scenario", "case3-matched", "no-such-scenario"),
     _c("faults", "--ts", "abc"),
     _c("faults", "--ts", "100"),
     _c("faults", "--duration", "0"),
@@ -178,6 +180,8 @@ CASES: list[Case] = [
     _c("compare", "--word-grid", "7"),
     _c("compare", "--word-grid", "a"),
     _c("compare", "--scenarios", "no-such-scenario"),
+    _c("compare", "--scenario", "no-such-scenario"),
+    _c("compare", "--ts-grid-ms", "0.1,5"),
     _c("compare", "--design", "missing.toml"),
     _c("compare", "--map-eta", "-1"),
     _c("compare", "--plant", "segway"),
@@ -201,6 +205,10 @@ CASES: list[Case] = [
     _c("codegen", "--out", "{file}"),
     # replay (the log's own contents are the replay module's; here the command line)
     _c("replay", "missing.log"),
+    _c("replay"),
+    _c("replay", "--log", "missing.log"),
+    _c("replay", "--log", "{file}"),  # not a .log/.asc/.blf name
+    _c("replay", "{file}", "--log", "{file}"),
     _c("replay", "."),
     _c("replay", "{file}", "--scenario", "no-such-scenario"),
     _c("replay", "{file}", "--design", "missing.toml"),
@@ -384,9 +392,9 @@ _COMMAND_OPTIONS: dict[str, tuple[str, ...]] = {
     "simulate": ("--plant", "--duration", "--dt", "--x0", "--plot", "--csv", "--controller", "--eta"),
     "hil": ("--duration", "--timeout", "--log", "--csv", "--plot", "--faults", "--seed", "--design", "--plant",
             "--bitrate", "--channel"),
-    "faults": ("--ts", "--duration", "--seed", "--scenarios", "--specs", "--markdown"),
-    "compare": ("--jobs", "--ts", "--ts-grid", "--word-grid", "--s-frac-grid", "--map-eta", "--map-amplitude",
-                "--scenarios", "--design"),
+    "faults": ("--ts-ms", "--duration", "--seed", "--scenario", "--specs", "--markdown"),
+    "compare": ("--jobs", "--ts-ms", "--ts-grid-ms", "--word-grid", "--s-frac-grid", "--map-eta", "--map-amplitude",
+                "--scenario", "--design"),
     "verify": ("--vectors", "--seed", "--scalar-vectors", "--scenario", "--design"),
     "pil": ("--vectors", "--seed", "--repeat", "--scenario", "--max-instructions", "--design"),
 }  # fmt: skip

@@ -62,10 +62,15 @@ def strip_options(argv: Iterable[str], names: Iterable[str]) -> list[str]:
     return out
 
 
-#: What the boot estimate printed before a guest run is based on (hil/vm/README.md, bench/bench_hil.py).
-BOOT_ESTIMATE = (
-    "boot measured at ~15 s (QEMU TCG, 1 vCPU, 2-core host); Python in the guest runs 10-20x slower than here"
-)
+#: The boot estimate when this machine has not booted the guest yet: what was measured, and where.
+BOOT_ESTIMATE = "boot ~15 s measured on an idle 2-core host (QEMU TCG, 1 vCPU); longer under load"
+
+
+def boot_estimate() -> str:
+    """The boot estimate printed before a guest run: the last boot measured here, else ``BOOT_ESTIMATE``."""
+    last = vm.last_boot()
+    what = f"last boot here took {last}" if last else BOOT_ESTIMATE
+    return f"{what}; Python in the guest runs 10-20x slower than here"
 
 
 class _Relay:
@@ -137,7 +142,7 @@ def run_command_in_guest(
             if value is not None:
                 shared[opt] = out / f"{opt.strip('-')}{value.suffix}"
                 guest_argv += [opt, str(shared[opt])]
-        print(f"twmr: this kernel has no CAN support; running inside the vcan guest kernel ({BOOT_ESTIMATE})",
+        print(f"twmr: this kernel has no CAN support; running inside the vcan guest kernel ({boot_estimate()})",
               file=sys.stderr)  # fmt: skip
         env = {
             PROGRESS_ENV: "1",

@@ -195,6 +195,30 @@ def run_in_guest(
     return r
 
 
+def boot_record_path() -> Path:
+    """Where the last measured guest boot time is kept (``$XDG_CACHE_HOME/twmr/guest-boot.txt``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "twmr" / "guest-boot.txt"
+
+
+def last_boot() -> str | None:
+    """The last measured boot on this machine as a phrase ("56 s at load 10.6 on 2026-12-15 01:51"), or None."""
+    try:
+        seconds, load, when = boot_record_path().read_text().split(" ", 2)
+        return f"{float(seconds):.0f} s at load {float(load):.1f} on {when.strip()}"
+    except (OSError, ValueError):
+        return None
+
+
+def _record_boot(seconds: float) -> None:
+    try:
+        path = boot_record_path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(f"{seconds:.1f} {os.getloadavg()[0]:.2f} {time.strftime('%Y-%m-%d %H:%M')}\n")
+    except OSError:
+        pass  # a cache, not a result
+
+
 def _boot_line(results: Path, t0: float) -> str | None:
     """One line once the guest stage has started the command (from the script's timing file), else None."""
     try:
@@ -206,6 +230,7 @@ def _boot_line(results: Path, t0: float) -> str | None:
     if "cmd_start_uptime" not in timing:
         return None
     up = float(timing["cmd_start_uptime"])
+    _record_boot(time.monotonic() - t0)
     return (
         f"twmr: guest booted and set up vcan in {time.monotonic() - t0:.1f} s "
         f"(guest uptime {up:.1f} s); the command runs now\n"

@@ -321,6 +321,16 @@ def make_design(pl: Plant, kwargs: dict[str, Any], *, nominal: str, sliding: boo
     return design(pl, nominal=nominal, sliding=sliding, **kwargs)  # type: ignore[arg-type]
 
 
+def add_scenario_option(p: argparse.ArgumentParser, what: str, *, dest: str = "scenarios") -> None:
+    """``--scenario NAME [NAME ...]`` (repeatable): the one spelling of a scenario selection.
+
+    ``--scenarios`` is accepted too (the older spelling of some commands), hidden from the help.
+    """
+    p.add_argument("--scenario", dest=dest, action="extend", nargs="+", metavar="NAME",
+                   help=f"{what}; repeatable, see 'twmr scenarios'")  # fmt: skip
+    p.add_argument("--scenarios", dest=dest, action="extend", nargs="+", help=argparse.SUPPRESS)
+
+
 def selected_scenarios(scenario: list[str] | None, no_scenarios: bool) -> tuple[str, ...]:
     """The scenarios of ``--scenario NAME`` (repeatable) / ``--no-scenarios``; default every thesis scenario."""
     if no_scenarios:

@@ -21,8 +21,7 @@ from ..compare import (
 )
 from ..errors import UsageError
 from ..report import check_out_dir, finite, write_report
-from ..scenarios import SCENARIOS
-from ._common import parse_float
+from ._common import add_scenario_option, parse_float
 
 _DESCRIPTION = """\
 What does implementing the thesis controller on a microcontroller cost?
@@ -47,8 +46,8 @@ keyed by the design, the scenario and the code, so an interrupted run resumes.
 examples:
   twmr compare --quick                                   # one scenario, small sweeps (~1 min)
   twmr compare                                           # everything (a few minutes on 2 cores)
-  twmr compare --scenarios case3-matched case4-place --plant thesis-eq-5.1
-  twmr compare --quick --ts-grid 1,2,5,10 --word-grid 14,16,32 --out out/small
+  twmr compare --scenario case3-matched case4-place --plant thesis-eq-5.1
+  twmr compare --quick --ts-grid-ms 1,2,5,10 --word-grid 14,16,32 --out out/small
   bash hil/vm/run-in-guest.sh --rwdir out -- .venv/bin/twmr compare --quick   # with the HIL over vcan
 
 """
@@ -66,20 +65,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "--scenarios",
-        nargs="+",
-        metavar="NAME",
-        default=None,
-        help="scenarios to compare (default: every thesis scenario; --quick: case3-matched). Known: "
-        + ", ".join(SCENARIOS),
-    )
+    add_scenario_option(p, "scenarios to compare (default: every thesis scenario; --quick: case3-matched)")
     p.add_argument(
         "--plant", default=None, metavar="PRESET", help="plant preset (default: the design file's, table-5.1)"
     )
     p.add_argument("--design", default=None, metavar="FILE.toml", help="design file (default: design/default.toml)")
     p.add_argument(
+        "--ts-ms",
         "--ts",
+        dest="ts",
         default=None,
         metavar="MS",
         help="sample time of the main comparison in ms, 1-20 (default: the design's)",
@@ -93,7 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-hil", action="store_true", help="do not try the firmware-over-CAN variant")
     g = p.add_argument_group("sweep grids (comma-separated)")
     g.add_argument(
+        "--ts-grid-ms",
         "--ts-grid",
+        dest="ts_grid",
         default=None,
         metavar="MS,...",
         help="sample times in ms, 0.5-20 (default " + ",".join(f"{v:g}" for v in DEFAULT_TS_GRID_MS) + ")",

@@ -10,7 +10,7 @@ from pathlib import Path
 from .. import faults, guest
 from ..errors import UsageError
 from ..faultbus import FaultSpec
-from ._common import DEFAULT_SEED, check_output_file, duration_type, seed_type
+from ._common import DEFAULT_SEED, add_scenario_option, check_output_file, duration_type, seed_type
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,14 +35,15 @@ def register(sub: argparse._SubParsersAction) -> None:
             "examples:\n"
             "  twmr faults --quick                       # the reduced matrix CI runs (~2 min in the guest)\n"
             "  twmr faults --json --markdown out/faults.md\n"
-            "  twmr faults --scenarios case1-rates --specs 'drop=0.02' 'burst=20ms@1s'\n"
-            "  twmr faults --limits --ts 5,10 --no-matrix\n"
+            "  twmr faults --scenario case1-rates --specs 'drop=0.02' 'burst=20ms@1s'\n"
+            "  twmr faults --limits --ts-ms 5,10 --no-matrix\n"
         ),
     )
     p.add_argument("--quick", action="store_true", help="the reduced matrix (one scenario, each kind once, 1.5 s)")
-    p.add_argument("--scenarios", nargs="+", metavar="NAME", help="scenarios (default: quick 1, full 2)")
+    add_scenario_option(p, "scenarios (default: quick 1, full 2)")
     p.add_argument("--specs", nargs="+", metavar="SPEC", help="run these fault specs instead of the matrix")
-    p.add_argument("--ts", default="5", metavar="MS,...", help="sample times in ms (default 5, the design's)")
+    p.add_argument("--ts-ms", "--ts", dest="ts", default="5", metavar="MS,...",
+                   help="sample times in ms (default 5, the design's)")  # fmt: skip
     p.add_argument("--duration", type=duration_type, metavar="S",
                    help="simulated seconds per run (default: quick 1.5, full 3)")  # fmt: skip
     p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
@@ -151,11 +152,11 @@ def _run_here(args: argparse.Namespace, matrix: list[tuple[str, str, str]], scen
 
 
 def _rebuild_argv(args: argparse.Namespace) -> list[str]:
-    argv = ["--ts", args.ts, "--seed", str(args.seed), "--channel", args.channel]
+    argv = ["--ts-ms", args.ts, "--seed", str(args.seed), "--channel", args.channel]
     if args.quick:
         argv.append("--quick")
     if args.scenarios:
-        argv += ["--scenarios", *args.scenarios]
+        argv += ["--scenario", *args.scenarios]
     if args.specs:
         argv += ["--specs", *args.specs]
     if args.duration is not None:

@@ -8,7 +8,15 @@ import json
 from ..designfile import load_design
 from ..errors import UsageError
 from ..pil import TARGET_INSTRUCTIONS, pil
-from ._common import DEFAULT_SEED, MAX_VECTORS, count_type, positive_number_type, seed_type, selected_scenarios
+from ._common import (
+    DEFAULT_SEED,
+    MAX_VECTORS,
+    add_scenario_option,
+    count_type,
+    positive_number_type,
+    seed_type,
+    selected_scenarios,
+)
 
 #: The most single-step repetitions per closed-loop step (each one is a QEMU batch over ~26 000 steps).
 MAX_REPEAT = 100
@@ -52,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"random vectors (default 100000, at most {MAX_VECTORS})")  # fmt: skip
     p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED, metavar="S",
                    help=f"seed of the random vectors (default {DEFAULT_SEED})")  # fmt: skip
-    p.add_argument("--scenario", action="append", metavar="NAME", help="only these scenarios (repeatable)")
+    add_scenario_option(p, "only these scenarios", dest="scenario")
     p.add_argument("--no-scenarios", action="store_true", help="skip the closed-loop scenarios")
     p.add_argument(
         "--repeat",

@@ -9,7 +9,7 @@ import sys
 from ..designfile import load_design
 from ..errors import UsageError
 from ..verify import verify
-from ._common import DEFAULT_SEED, MAX_VECTORS, count_type, seed_type, selected_scenarios
+from ._common import DEFAULT_SEED, MAX_VECTORS, add_scenario_option, count_type, seed_type, selected_scenarios
 
 _DESCRIPTION = """\
 Compile the fixed-point OISMC core with the design's generated constants
@@ -59,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="random vectors also run through the line-for-line scalar twin (default 20000; all go through the "
         "vectorised twin)",
     )
-    p.add_argument("--scenario", action="append", metavar="NAME", help="only these scenarios (repeatable)")
+    add_scenario_option(p, "only these scenarios", dest="scenario")
     p.add_argument("--no-scenarios", action="store_true", help="skip the closed-loop scenarios and the accuracy study")
     p.add_argument("--sanitize", action="store_true", help="build the harness with -fsanitize=undefined,address")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
