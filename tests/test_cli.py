@@ -311,3 +311,20 @@ def test_design_file_json_has_both_eta_bounds_and_the_formats(capsys: pytest.Cap
 def test_design_file_refuses_options_it_would_ignore(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["design", "--design", "design/default.toml", "--eta", "1"]) == 2
     _one_error_line(capsys.readouterr().err, contains="drop --eta")
+
+
+def test_codegen_check_ignores_the_path_of_an_identical_design(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    copy = tmp_path / "same.toml"
+    copy.write_text((Path(__file__).resolve().parents[1] / "design" / "default.toml").read_text())
+    assert cli.main(["codegen", "--check", "--design", str(copy)]) == 0
+
+
+def test_codegen_check_shows_the_diff_of_real_drift(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    changed = tmp_path / "changed.toml"
+    changed.write_text("[sliding]\neta = 0.25\n")
+    assert cli.main(["codegen", "--check", "--design", str(changed)]) == 1
+    cap = capsys.readouterr()
+    assert "-eta M[0][0]" in cap.out and cap.out.count("\n+") >= 1  # a unified diff of the gain tables
+    _one_error_line(cap.err, contains="differ from what")

@@ -201,7 +201,7 @@ CASES: list[Case] = [
     _c("pil", "--design", "missing.toml"),
     # codegen
     _c("codegen", "--check", "--design", "missing.toml"),
-    _c("codegen", "--out", "missing/dir"),
+    _c("codegen", "--check", "--out", "missing/dir"),  # --check writes nothing, creates nothing
     _c("codegen", "--out", "{file}"),
     # replay (the log's own contents are the replay module's; here the command line)
     _c("replay", "missing.log"),

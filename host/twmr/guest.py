@@ -118,16 +118,37 @@ def _copy_atomically(src: Path, dest: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _replace_folder(src: Path, dest: Path) -> None:
+    """``dest`` becomes a copy of ``src``: written beside it first, so nothing stale or half-copied remains."""
+    tmp = dest.with_name(f".{dest.name}.twmr-tmp")
+    old = dest.with_name(f".{dest.name}.twmr-old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        shutil.copytree(src, tmp)
+        if dest.exists():
+            os.replace(dest, old)
+        os.replace(tmp, dest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def run_command_in_guest(
-    command: str, argv: list[str], outputs: Mapping[str, Path | None], *, timeout_s: float = 1800.0
+    command: str,
+    argv: list[str],
+    outputs: Mapping[str, Path | None],
+    *,
+    timeout_s: float = 1800.0,
+    folders: Mapping[str, Path] | None = None,
 ) -> dict[str, Any]:
     """Run ``twmr COMMAND ARGV`` in the guest and return its JSON result; copy ``outputs`` back.
 
     ``outputs`` maps an output option (e.g. ``--log``) to the file the user asked for (or None);
     the guest writes it into the shared folder, this copies it to the asked path (the command checked
     its folder before). ``argv`` must not contain ``--vm``, ``--result-file`` or the output options
-    (see ``strip_options``). The guest command's progress (stderr) streams to ours while it runs; the
-    shared folder is removed however this ends (Ctrl-C included).
+    (see ``strip_options``). ``folders`` does the same for output folders (``--out DIR``): the folder
+    is replaced by the guest's as a whole. The guest command's progress (stderr) streams to ours while
+    it runs; the shared folder is removed however this ends (Ctrl-C included).
     """
     try:
         vm.ensure_installed()
@@ -142,6 +163,9 @@ def run_command_in_guest(
             if value is not None:
                 shared[opt] = out / f"{opt.strip('-')}{value.suffix}"
                 guest_argv += [opt, str(shared[opt])]
+        for opt in folders or {}:
+            shared[opt] = out / opt.strip("-")
+            guest_argv += [opt, str(shared[opt])]
         print(f"twmr: this kernel has no CAN support; running inside the vcan guest kernel ({boot_estimate()})",
               file=sys.stderr)  # fmt: skip
         env = {
@@ -158,6 +182,9 @@ def run_command_in_guest(
             msg = lines[-1].removeprefix("twmr: error: ") if lines else f"guest run failed with status {r.returncode}"
             raise HilError(msg)
         for opt, path in shared.items():
+            if folders and opt in folders:
+                _replace_folder(path, folders[opt])
+                continue
             dest = outputs[opt]
             assert dest is not None
             _copy_atomically(path, dest)

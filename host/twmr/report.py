@@ -857,6 +857,8 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
         f"worker(s) in {doc['runs']['wall_s']:.0f} s. All numbers are in `compare.json`."
         + (" **Quick mode**: small sweeps." if cfg["quick"] else "")
     )
+    if not (doc.get("hil") or {}).get("available"):
+        d.p(f"**Skipped variant: the firmware over CAN** ({doc['hil']['reason']}).")
     d.h(2, "Headline")
     d.ul([an["sentences"].get("ts", ""), an["sentences"].get("q", ""), an["sentences"].get("firmware", "")])
     if "overlay:" + HEADLINE in figures:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -53,22 +55,60 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: Lines of a drift diff shown per file (the whole diff: regenerate and use git diff).
+DIFF_LINES = 40
+
+
+def _committed_source(out: Path) -> str | None:
+    """The design file named in the committed header (``design file: ...``), or None."""
+    try:
+        text = (out / "oismc_config.h").read_text()
+    except OSError:
+        return None
+    m = re.search(r"^ \* design file: (.+)$", text, re.M)
+    return m.group(1).strip() if m else None
+
+
+def _print_diff(files: dict[str, bytes], out: Path, bad: list[str]) -> None:
+    """A unified diff (committed -> what the design generates) of each drifted file, on stdout."""
+    for name in bad:
+        path = out / name
+        if not path.exists():
+            print(f"{path}: missing")
+            continue
+        old = path.read_text(errors="replace").splitlines()
+        new = files[name].decode(errors="replace").splitlines()
+        diff = list(difflib.unified_diff(old, new, str(path), f"{name} (generated)", lineterm="", n=1))
+        print("\n".join(diff[:DIFF_LINES]))
+        if len(diff) > DIFF_LINES:
+            print(f"... {len(diff) - DIFF_LINES} more diff lines in {name}")
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else codegen.GENERATED_DIR
-    if not out.is_dir():
-        what = "is not a folder" if out.exists() else "does not exist (create it first)"
-        raise UsageError(f"--out {str(out)!r} {what}")
+    if out.exists() and not out.is_dir():  # like every --out DIR, a missing folder is created (by the write)
+        raise UsageError(f"--out {str(out)!r} is a file, not a folder")
     df = load_design(args.design)
     files, notes = codegen.generate_all(df)
     for note in notes:
         print(f"twmr: note: {note}", file=sys.stderr)
     if args.check:
+        if not out.is_dir():
+            raise UsageError(f"--out {str(out)!r}: no such folder to check")
         bad = codegen.drifted(files, out)
+        committed = _committed_source(out)
+        if bad and committed is not None and committed != df.source:
+            # The same design under another path must not count as drift: the path is only a comment.
+            same, _ = codegen.generate_all(df.with_(source=committed))
+            if not codegen.drifted(same, out):
+                bad = []
+        if bad and not args.json:
+            _print_diff(files, out, bad)
         if args.json:
             print(json.dumps({"check": True, "out": str(out), "files": sorted(files), "drifted": bad}, indent=2))
         if bad:
             print(
-                f"twmr: codegen --check: {len(bad)} file(s) in {out} differ from what {df.source} generates: "
+                f"twmr: error: codegen --check: {len(bad)} file(s) in {out} differ from what {df.source} generates: "
                 + ", ".join(bad)
                 + " (run `twmr codegen`)",
                 file=sys.stderr,

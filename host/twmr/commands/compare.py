@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
+from .. import guest
 from ..compare import (
     DEFAULT_MAP_AMPLITUDE,
     DEFAULT_MAP_ETA,
@@ -14,6 +16,7 @@ from ..compare import (
     DEFAULT_TS_GRID_MS,
     DEFAULT_WORD_GRID,
     VARIANTS,
+    CompareConfig,
     cpu_count,
     default_cache_dir,
     make_config,
@@ -21,7 +24,7 @@ from ..compare import (
 )
 from ..errors import UsageError
 from ..report import check_out_dir, finite, write_report
-from ._common import add_scenario_option, parse_float
+from ._common import add_scenario_option, parse_float, print_written
 
 _DESCRIPTION = """\
 What does implementing the thesis controller on a microcontroller cost?
@@ -85,6 +88,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-cache", action="store_true", help="recompute everything and store nothing")
     p.add_argument("--cache", default=None, metavar="DIR", help=f"cache folder (default: {default_cache_dir()})")
     p.add_argument("--no-hil", action="store_true", help="do not try the firmware-over-CAN variant")
+    p.add_argument("--vm", choices=("auto", "always", "never"), default="auto",
+                   help="run the firmware-over-CAN variant inside the vcan guest kernel: auto = when this kernel "
+                   "has no CAN (the other variants run here first; the guest reads them from the cache)")  # fmt: skip
+    p.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)  # used by the guest re-run
     g = p.add_argument_group("sweep grids (comma-separated)")
     g.add_argument(
         "--ts-grid-ms",
@@ -166,19 +173,62 @@ def run(args: argparse.Namespace) -> int:
     )
     cache_dir = None if args.no_cache else (Path(args.cache) if args.cache else default_cache_dir())
     argv = ["twmr", "compare", *sys.argv[2:]] if sys.argv[1:2] == ["compare"] else None
+    if cfg.hil and guest.needs_vm(args.vm, "socketcan", cfg.hil_channel):
+        return _in_guest(args, cfg, jobs, cache_dir, out_dir, argv)
     res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv)
+    _remove_stale_report(out_dir)
     files = write_report(res, out_dir)
-    if args.json:
-        print(json.dumps(finite(res.doc), indent=1))
+    if args.result_file is not None:  # inside the guest: the host prints the summary
+        args.result_file.write_text(json.dumps(finite(res.doc)))
         return 0
+    return _summary(args, finite(res.doc), files)
+
+
+def _remove_stale_report(out_dir: Path) -> None:
+    """The figures and report files of an earlier run in ``out_dir`` (so none survives this one)."""
+    for name in ("report.md", "report.html", "compare.json"):
+        (out_dir / name).unlink(missing_ok=True)
+    figures = out_dir / "figures"
+    if figures.is_dir():
+        for f in figures.glob("*.png"):
+            f.unlink()
+
+
+def _in_guest(args: argparse.Namespace, cfg: CompareConfig, jobs: int, cache_dir: Path | None, out_dir: Path,
+              argv: list[str] | None) -> int:  # fmt: skip
+    """Everything but the firmware over CAN here (cached), then the same command in the vcan guest."""
+    if cache_dir is None:
+        raise UsageError("--no-cache with the firmware over CAN in the guest would compute everything twice; "
+                         "drop --no-cache or add --no-hil")  # fmt: skip
+    print("twmr: compare: the variants without CAN run here first; the guest then reads them from the cache",
+          file=sys.stderr)  # fmt: skip
+    run_compare(dataclasses.replace(cfg, hil=False), workers=jobs, cache_dir=cache_dir, argv=argv)
+    given = argv[2:] if argv else []
+    guest_argv = [*guest.strip_options(given, ("--vm", "--result-file", "--out", "--jobs", "--json", "--cache")),
+                  "--jobs", "1", "--cache", str(cache_dir.resolve())]  # fmt: skip
+    out_dir.parent.mkdir(parents=True, exist_ok=True)  # --out DIR of a report command may be created
+    doc = guest.run_command_in_guest("compare", guest_argv, {}, folders={"--out": out_dir})
+    files = {k: str(out_dir / Path(v).name) for k, v in (doc.get("files") or {}).items() if k != "figure_list"}
+    return _summary(args, doc, files)
+
+
+def _summary(args: argparse.Namespace, doc: dict, files: dict[str, str]) -> int:
+    hil = doc.get("hil") or {}
+    if not hil.get("available"):
+        print(f"twmr: warning: the firmware-over-CAN variant was skipped: {hil.get('reason')}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(doc, indent=1))
+        return 0
+    res_doc = doc
     for key in ("ts", "q", "firmware"):
-        line = res.doc["analysis"]["sentences"].get(key)
+        line = res_doc["analysis"]["sentences"].get(key)
         if line:
             print(f"- {line}")
-    r = res.doc["runs"]
+    r = res_doc["runs"]
     print(
         f"runs: {r['total']} ({r['computed']} computed, {r['cached']} cached) on {r['workers']} worker(s), "
         f"{r['wall_s']:.1f} s"
     )
     print(f"report: {files['html']} (and {files['markdown']}); numbers: {files['json']}")
+    print_written([files["html"], files["markdown"], files["json"], files["figures"]])
     return 0
