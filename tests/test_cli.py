@@ -328,3 +328,38 @@ def test_codegen_check_shows_the_diff_of_real_drift(tmp_path: Path, capsys: pyte
     cap = capsys.readouterr()
     assert "-eta M[0][0]" in cap.out and cap.out.count("\n+") >= 1  # a unified diff of the gain tables
     _one_error_line(cap.err, contains="differ from what")
+
+
+def test_bitrate_reaches_python_can(monkeypatch: pytest.MonkeyPatch) -> None:
+    import can
+
+    from twmr.commands import hil as hil_cmd
+
+    seen: dict[str, object] = {}
+
+    def fake_run_hil(*_: object, **kw: object) -> None:
+        seen.update(can.util.load_config(config={"interface": kw["interface"], "channel": kw["channel"]}))
+        raise KeyboardInterrupt  # stop here: the bus is what this test is about
+
+    monkeypatch.setenv("CAN_BITRATE", "")  # restored (unset) after the test; empty = not set for python-can
+    monkeypatch.setattr(hil_cmd, "run_hil", fake_run_hil)
+    argv = ["hil", "case3-matched", "--interface", "virtual", "--channel", "x", "--bitrate", "250000", "--no-firmware"]
+    assert cli.main(argv) == 130
+    assert seen["bitrate"] == 250000
+
+
+def test_plot_titles_name_the_scenarios_own_thesis_figures() -> None:
+    from twmr.plots import THESIS_FIGURES, panel_title
+    from twmr.scenarios import SCENARIOS
+
+    assert panel_title("case3-unmatched", "tilt", "tilt angle x1") == "tilt angle x1 (Figure 5.28)"
+    assert panel_title("case1-position-yaw", "yaw", "yaw angle x5") == "yaw angle x5 (Figure 5.3)"
+    assert panel_title("setpoint-step", "tilt", "tilt angle x1") == "tilt angle x1"  # not in the thesis
+    import re
+
+    for name, figs in THESIS_FIGURES.items():
+        m = re.search(r"Figures? 5\.(\d+)(?:-5\.(\d+))?", SCENARIOS[name].source)
+        assert m, name
+        first, last = int(m.group(1)), int(m.group(2) or m.group(1))
+        for fig in figs.values():  # every figure named is one the scenario's own source lists
+            assert first <= int(fig.removeprefix("Figure 5.")) <= last, (name, fig)

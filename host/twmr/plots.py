@@ -25,6 +25,35 @@ THESIS_OUTPUTS = (
     (2, "position x3", "Figure 5.25"),
     (4, "yaw angle x5", "Figure 5.26"),
 )
+#: The thesis figure each panel corresponds to, per scenario (from the thesis' captions; panels: tilt,
+#: position, yaw, torque, sliding). A missing panel has no figure of its own in the thesis; case 1's
+#: rate scenarios plot x2, x4, x6, which these panels do not show.
+THESIS_FIGURES: dict[str, dict[str, str]] = {
+    "case1-position-yaw": {"tilt": "Figure 5.1", "position": "Figure 5.2", "yaw": "Figure 5.3"},
+    "case1-tilt-position": {"tilt": "Figure 5.4", "position": "Figure 5.4", "yaw": "Figure 5.4",
+                            "torque": "Figure 5.5", "sliding": "Figure 5.6"},
+    "case1-tilt-large": {"tilt": "Figure 5.11"},
+    "case1-all-states": {"tilt": "Figure 5.14", "position": "Figure 5.14", "yaw": "Figure 5.14",
+                         "torque": "Figure 5.16"},
+    "case2-matched": {"tilt": "Figure 5.17", "position": "Figure 5.17", "yaw": "Figure 5.17",
+                      "torque": "Figure 5.19", "sliding": "Figure 5.20"},
+    "case3-matched": {"tilt": "Figure 5.24", "position": "Figure 5.25", "yaw": "Figure 5.26", "torque": "Figure 5.27"},
+    "case3-unmatched": {"tilt": "Figure 5.28", "position": "Figure 5.29", "yaw": "Figure 5.30",
+                        "torque": "Figure 5.31", "sliding": "Figure 5.32"},
+    "case3-params": {"tilt": "Figure 5.33", "position": "Figure 5.34", "torque": "Figure 5.35",
+                     "sliding": "Figure 5.36"},
+    "case4-place": {"tilt": "Figure 5.37", "position": "Figure 5.37", "yaw": "Figure 5.37",
+                    "torque": "Figure 5.38", "sliding": "Figure 5.39"},
+}  # fmt: skip
+_PANELS = ("tilt", "position", "yaw")
+
+
+def panel_title(scenario: str, panel: str, name: str) -> str:
+    """``name`` with the scenario's own thesis figure for that panel, when it has one."""
+    fig = THESIS_FIGURES.get(scenario, {}).get(panel)
+    return f"{name} ({fig})" if fig else name
+
+
 _COLOURS = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
@@ -44,18 +73,18 @@ def _state_panel(ax: Axes, results: Sequence[SimResult], index: int, title: str)
     ax.legend(loc="best", fontsize="small")
 
 
-def _torque_panel(ax: Axes, results: Sequence[SimResult]) -> None:
+def _torque_panel(ax: Axes, results: Sequence[SimResult], title: str) -> None:
     for c, r in zip(_COLOURS, results, strict=False):
         ax.plot(r.t, r.u[:, 0], color=c, label=f"{_label(r)} C_L")
         ax.plot(r.t, r.u[:, 1], color=c, linestyle=":", label=f"{_label(r)} C_R")
-    ax.set_title("wheel torques (Figure 5.27)")
+    ax.set_title(title)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("torque (N*m)")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize="small", ncol=2)
 
 
-def _sliding_panel(ax: Axes, results: Sequence[SimResult]) -> None:
+def _sliding_panel(ax: Axes, results: Sequence[SimResult], title: str) -> None:
     drawn = False
     for c, r in zip(_COLOURS, results, strict=False):
         if not r.s.any():
@@ -67,14 +96,14 @@ def _sliding_panel(ax: Axes, results: Sequence[SimResult]) -> None:
         ax.legend(loc="best", fontsize="small")
     else:
         ax.text(0.5, 0.5, "no sliding variable (state feedback only)", ha="center", va="center", transform=ax.transAxes)
-    ax.set_title("sliding variables s = G(x - x(0)) - zeta (eq. 4.33)")
+    ax.set_title(title)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("s")
     ax.grid(True, alpha=0.3)
 
 
 def comparison_figure(results: Sequence[SimResult], title: str | None = None) -> Figure:
-    """Tilt, position and yaw of every run overlaid (Figures 5.24-5.26), then torques and sliding variables.
+    """Tilt, position and yaw of every run overlaid, then torques and sliding variables; titles name the thesis figures.
 
     All ``results`` should share scenario and plant (the title names the first one's).
     """
@@ -82,11 +111,14 @@ def comparison_figure(results: Sequence[SimResult], title: str | None = None) ->
         raise UsageError("nothing to plot: no simulation results")
     fig = Figure(figsize=(15, 8.5), layout="constrained")
     grid = fig.add_gridspec(2, 6)
-    for k, (index, name, figure) in enumerate(THESIS_OUTPUTS):
-        _state_panel(fig.add_subplot(grid[0, 2 * k : 2 * k + 2]), results, index, f"{name} ({figure})")
-    _torque_panel(fig.add_subplot(grid[1, 0:3]), results)
-    _sliding_panel(fig.add_subplot(grid[1, 3:6]), results)
     first = results[0]
+    scen = first.scenario
+    for k, (index, name, _) in enumerate(THESIS_OUTPUTS):
+        title = panel_title(scen, _PANELS[k], name)
+        _state_panel(fig.add_subplot(grid[0, 2 * k : 2 * k + 2]), results, index, title)
+    _torque_panel(fig.add_subplot(grid[1, 0:3]), results, panel_title(scen, "torque", "wheel torques"))
+    _sliding_panel(fig.add_subplot(grid[1, 3:6]), results,
+                   panel_title(scen, "sliding", "sliding variables s = G(x - x(0)) - zeta (eq. 4.33)"))  # fmt: skip
     fig.suptitle(title or f"{first.scenario} on plant preset {first.plant}")
     return fig
 

@@ -52,6 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "  twmr hil case3-matched --plot out/hil.png\n"
             "  twmr hil case1-tilt-large --mode realtime --json\n"
             "  twmr hil case3-matched --interface socketcan --channel can0 --no-firmware   # a real board\n"
+            "  twmr hil case3-matched --interface slcan --channel /dev/ttyACM0 --bitrate 500000 --no-firmware\n"
             "  twmr hil case3-matched --duration 3 --faults drop=0.01,burst=40ms@2s --seed 7 --log out/f.log\n\n"
             "faults (docs/faults.md): --faults SPEC injects them between the host and the bus (lockstep only);\n"
             "the firmware model then predicts every frame the firmware sends, and the report counts what\n"
@@ -66,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--design", type=Path, help="design TOML of the firmware (default design/default.toml)")
     p.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
     p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
+    p.add_argument("--bitrate", type=int, metavar="BIT/S",
+                   help="bus bitrate for python-can interfaces that set it (slcan, pcan, kvaser, ...), e.g. 500000; "
+                   "SocketCAN sets it outside: ip link set can0 type can bitrate 500000")  # fmt: skip
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default lockstep")
     p.add_argument("--duration", type=duration_type, metavar="S",
                    help=f"simulated seconds instead of the scenario's (at most {MAX_DURATION_S:g})")  # fmt: skip
@@ -221,6 +225,14 @@ def check_outputs(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_outputs(args)
+    if args.bitrate is not None:
+        if args.interface == "socketcan":
+            raise UsageError(f"--bitrate: SocketCAN sets the bitrate outside the program: "
+                             f"ip link set {args.channel} type can bitrate {args.bitrate}")  # fmt: skip
+        if not 10_000 <= args.bitrate <= 1_000_000:
+            raise UsageError(f"--bitrate {args.bitrate}: classic CAN runs at 10000-1000000 bit/s")
+        # python-can takes a bitrate it is not given from CAN_BITRATE (can.util.load_config): no transport change.
+        os.environ["CAN_BITRATE"] = str(args.bitrate)
     if args.interface == "socketcan":
         try:
             _check_channel(args.channel)
