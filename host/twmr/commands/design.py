@@ -203,6 +203,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     params = ", ".join(f"{f.name}={getattr(pl.params, f.name):g}" for f in fields(pl.params))
     print(f"plant preset: {pl.name} ({pl.description})")
+    if args.plant == "thesis-eq-5.1":
+        print("  (the thesis' printed plant; hil, compare and the firmware run design/default.toml: the table-5.1 "
+              "robot, discrete at 5 ms; see 'twmr design --design design/default.toml')")  # fmt: skip
     print(f"parameters: {params}")
     print(f"states: {', '.join(STATE_NAMES)}; inputs: torque_left, torque_right (N*m)")
     if nominal == "lqr":

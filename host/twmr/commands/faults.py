@@ -10,7 +10,7 @@ from pathlib import Path
 from .. import faults, guest
 from ..errors import UsageError
 from ..faultbus import FaultSpec
-from ._common import DEFAULT_SEED, add_scenario_option, check_output_file, duration_type, seed_type
+from ._common import DEFAULT_SEED, add_scenario_option, check_output_file, duration_type, print_written, seed_type
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -118,10 +118,13 @@ def run(args: argparse.Namespace) -> int:
         report["limits_markdown"] = faults.limits_table(limits, controller)
         if args.markdown is not None:
             args.markdown.write_text(report["markdown"] + "\n\n" + report["limits_markdown"] + "\n")
+    if args.result_file is not None:
+        return 1 if report["problems"] else 0  # inside the guest: the host prints the report
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps({**report, "files": [str(args.markdown)] if args.markdown else []}, indent=2))
     else:
         print(_report_text(report))
+        print_written([args.markdown])
     return 1 if report["problems"] else 0
 
 

@@ -15,11 +15,13 @@ from ._common import (
     MAX_SAMPLES,
     add_design_options,
     add_plant_options,
+    atomic_output,
     build_plant,
     check_output_file,
     design_kwargs,
     parse_float,
     parse_vector,
+    print_written,
 )
 
 _DESCRIPTION = """\
@@ -54,6 +56,10 @@ examples:
   twmr simulate case3-matched --plant thesis-eq-5.1 --controller oismc lqr
   twmr simulate case3-matched --plant table-5.1 --json --plot out/case3.png --csv out/case3.csv
   twmr simulate case1-tilt-large --torque-limit 5      # the robot falls: exit 3
+
+defaults: the plant 'thesis-eq-5.1' and the thesis gains, continuous (the thesis' own runs);
+'hil' and 'compare' run design/default.toml instead (the 'table-5.1' robot, discrete at 5 ms):
+'twmr design --design design/default.toml' shows it, '--plant table-5.1' simulates that robot.
 """
 )
 
@@ -115,7 +121,8 @@ def _write_csvs(cmp: Comparison, path: Path) -> list[str]:
     for run in cmp.runs:
         target = paths[run.name]
         try:
-            run.result.write_csv(target)
+            with atomic_output(target) as tmp:
+                run.result.write_csv(tmp)
         except OSError as exc:
             raise UsageError(f"cannot write CSV {str(target)!r}: {exc.strerror or exc}") from None
         written.append(str(target))
@@ -155,7 +162,8 @@ def run(args: argparse.Namespace) -> int:
     if plot is not None:
         from ..plots import save_comparison  # matplotlib loads only when a plot is asked for
 
-        save_comparison([r.result for r in cmp.runs], plot)
+        with atomic_output(plot) as tmp:
+            save_comparison([r.result for r in cmp.runs], tmp)
         files["plot"] = str(plot)
     if csv is not None:
         files["csv"] = _write_csvs(cmp, csv)
@@ -165,8 +173,5 @@ def run(args: argparse.Namespace) -> int:
     print(header(cmp))
     print()
     print(text_tables(cmp))
-    if files["plot"]:
-        print(f"plot: {files['plot']}")
-    for c in files["csv"]:  # type: ignore[attr-defined]
-        print(f"csv: {c}")
+    print_written([files["plot"], *files["csv"]])  # type: ignore[list-item,misc]
     return 0
