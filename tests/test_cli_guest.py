@@ -124,3 +124,15 @@ def test_atomic_output_leaves_nothing_when_interrupted(tmp_path: Path) -> None:
         assert tmp.suffix == ".png"  # matplotlib picks the format from it
         tmp.write_text("whole")
     assert target.read_text() == "whole" and os.listdir(tmp_path) == ["plot.png"]
+
+
+def test_ctrl_c_during_a_guest_run_stops_it_and_leaves_no_temp_folder(fake_vm: Path) -> None:
+    before = set(Path(tempfile.gettempdir()).glob("twmr-*"))
+
+    def progress(text: str) -> None:
+        if "step one" in text:
+            raise KeyboardInterrupt  # as Ctrl-C arrives in the host's wait loop
+
+    with pytest.raises(KeyboardInterrupt):
+        vm.run_in_guest(["twmr", "x"], [], 30.0, progress=progress)
+    assert set(Path(tempfile.gettempdir()).glob("twmr-*")) <= before
