@@ -859,6 +859,11 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
     )
     if not (doc.get("hil") or {}).get("available"):
         d.p(f"**Skipped variant: the firmware over CAN** ({doc['hil']['reason']}).")
+    else:
+        for name, entry in doc["scenarios"].items():
+            h = entry["variants"].get("hil") or {}
+            if h.get("status") in ("failed", "skipped"):
+                d.p(f"**The firmware over CAN {h['status']} on {name}** ({h.get('reason')}).")
     d.h(2, "Headline")
     d.ul([an["sentences"].get("ts", ""), an["sentences"].get("q", ""), an["sentences"].get("firmware", "")])
     if "overlay:" + HEADLINE in figures:

@@ -216,6 +216,12 @@ def _summary(args: argparse.Namespace, doc: dict, files: dict[str, str]) -> int:
     hil = doc.get("hil") or {}
     if not hil.get("available"):
         print(f"twmr: warning: the firmware-over-CAN variant was skipped: {hil.get('reason')}", file=sys.stderr)
+    else:
+        for name, entry in (doc.get("scenarios") or {}).items():
+            h = (entry.get("variants") or {}).get("hil") or {}
+            if h.get("status") in ("failed", "skipped"):
+                print(f"twmr: warning: the firmware-over-CAN run of {name} {h['status']}: {h.get('reason')}",
+                      file=sys.stderr)  # fmt: skip
     if args.json:
         print(json.dumps(doc, indent=1))
         return 0
