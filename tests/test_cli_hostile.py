@@ -1,14 +1,14 @@
 """The CLI against hostile input: one line on stderr, an exit code from the table, nothing written, nothing run.
 
 Every case runs the real ``twmr`` entry point (``twmr.cli.main``, as the console script calls it) in its
-own process: a child forked from this one after the heavy imports (numpy, scipy, control, matplotlib) are
-done, so a case costs milliseconds instead of the 2 s an interpreter start with those imports costs.
+own process: a child forked from a helper interpreter that did the heavy imports (numpy, scipy, control,
+matplotlib) once, so a case costs milliseconds instead of the 2 s an interpreter start with them costs.
 A few cases also run as a fresh ``python -m twmr.cli`` subprocess, to show the two agree.
 
 In the child, the entry points that start real work (a simulation, a HIL run, a firmware build, a guest
 boot, a campaign, a report) are replaced by a sentinel that exits ``WORK_STARTED``: a hostile value must be
-refused before any of them is reached. Each case runs in a fresh empty folder, which must stay empty, and
-must leave no new ``/tmp/twmr-*`` folder.
+refused before any of them is reached. Each case runs in a fresh empty folder with its own empty TMPDIR,
+and both must stay empty.
 
 ``FUZZ_FOUND`` holds what the argv fuzzer at the end found; it runs as part of the table.
 """
@@ -16,12 +16,14 @@ must leave no new ``/tmp/twmr-*`` folder.
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
 import subprocess
 import sys
 import tempfile
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -272,8 +274,12 @@ class Outcome:
     stderr: str
 
 
-def run_forked(argv: list[str], cwd: Path) -> Outcome:
-    """``twmr ARGV`` in a forked child with the work entry points replaced by the sentinel."""
+def run_forked(argv: list[str], cwd: Path, tmp: Path | None = None) -> Outcome:
+    """``twmr ARGV`` in a forked child with the work entry points replaced by the sentinel.
+
+    ``tmp`` is the child's TMPDIR (its own, so that temp folders it leaves are its own, not another
+    program's on a shared /tmp).
+    """
     out_r, out_w = os.pipe()
     err_r, err_w = os.pipe()
     pid = os.fork()
@@ -286,6 +292,9 @@ def run_forked(argv: list[str], cwd: Path) -> Outcome:
             sys.stderr = io.TextIOWrapper(os.fdopen(2, "wb", closefd=False), write_through=True)
             sys.argv = ["twmr", *argv]
             os.chdir(cwd)
+            if tmp is not None:
+                os.environ["TMPDIR"] = str(tmp)
+                tempfile.tempdir = None
             signal.alarm(CASE_TIMEOUT_S)
             import importlib
 
@@ -327,10 +336,6 @@ def _tree(path: Path) -> list[str]:
     return sorted(str(p.relative_to(path)) for p in path.rglob("*"))
 
 
-def _twmr_tmp() -> set[str]:
-    return {p.name for p in Path(tempfile.gettempdir()).glob("twmr-*")}
-
-
 def check_refused(outcome: Outcome, case: Case, cwd: Path) -> None:
     """The contract for hostile input."""
     what = f"twmr {' '.join(case.argv)} -> exit {outcome.code}\nstderr: {outcome.stderr}"
@@ -344,9 +349,59 @@ def check_refused(outcome: Outcome, case: Case, cwd: Path) -> None:
     assert _tree(cwd) == [], f"files were created: {_tree(cwd)}: {what}"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _heavy_imports_once() -> None:
+class _Server:
+    """A fresh single-threaded interpreter that did the heavy imports once and forks one child per case.
+
+    Forking pytest itself is not safe: earlier tests leave threads (tqdm's monitor, pools) whose locks a
+    child could inherit held. This process has none.
+    """
+
+    def __init__(self) -> None:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "host"), str(REPO / "tests")])}
+        self.proc = subprocess.Popen([sys.executable, "-c", "import test_cli_hostile as t; t.serve()"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)  # fmt: skip
+
+    def run(self, argv: list[str], cwd: Path, tmp: Path | None) -> Outcome:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps({"argv": argv, "cwd": str(cwd), "tmp": str(tmp) if tmp else None}) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        assert line, "the hostile-input server died"
+        return Outcome(**json.loads(line))
+
+    def close(self) -> None:
+        if self.proc.stdin is not None:
+            self.proc.stdin.close()
+        self.proc.wait(timeout=30)
+
+
+def serve() -> None:
+    """The server loop: one JSON request per stdin line, one JSON outcome per stdout line."""
     _preload()
+    out = sys.stdout
+    for line in sys.stdin:
+        req = json.loads(line)
+        o = run_forked(req["argv"], Path(req["cwd"]), Path(req["tmp"]) if req["tmp"] else None)
+        out.write(json.dumps(o.__dict__) + "\n")
+        out.flush()
+
+
+_SERVER: _Server | None = None
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _server() -> Iterator[None]:
+    global _SERVER
+    _SERVER = _Server()
+    yield
+    _SERVER.close()
+    _SERVER = None
+
+
+def run_case(argv: list[str], cwd: Path, tmp: Path | None = None) -> Outcome:
+    """``twmr ARGV`` in a child of the server (see ``_Server``), with ``tmp`` as its TMPDIR."""
+    assert _SERVER is not None
+    return _SERVER.run(argv, cwd, tmp)
 
 
 def _case_id(c: Case) -> str:
@@ -359,10 +414,11 @@ def test_hostile_input_is_refused_in_one_line_before_any_work(case: Case, tmp_pa
     cwd.mkdir()
     scratch = tmp_path / "scratch"
     scratch.mkdir()
-    before = _twmr_tmp()
-    outcome = run_forked(_materialise(case, cwd, scratch), cwd)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    outcome = run_case(_materialise(case, cwd, scratch), cwd, tmp)
     check_refused(outcome, case, cwd)
-    assert _twmr_tmp() <= before, f"left temp folders: {_twmr_tmp() - before}"
+    assert _tree(tmp) == [], f"left temp files: {_tree(tmp)}"
 
 
 @pytest.mark.parametrize(
@@ -416,7 +472,7 @@ def hostile_argv(draw: st.DrawFn) -> list[str]:
 def test_fuzzed_argv_is_refused_in_one_line_or_accepted_without_a_traceback(argv: list[str]) -> None:
     with tempfile.TemporaryDirectory(prefix="hostile-") as d:
         cwd = Path(d)
-        outcome = run_forked(argv, cwd)
+        outcome = run_case(argv, cwd)
         what = f"twmr {' '.join(argv)} -> exit {outcome.code}\nstderr: {outcome.stderr}"
         assert "Traceback" not in outcome.stderr, what
         if outcome.code == WORK_STARTED:
