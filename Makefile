@@ -68,7 +68,7 @@ faults:
 
 # The comparison report for a small sweep, kept as a CI artifact (git-ignored).
 compare:
-	$(TWMR) compare --quick --jobs 2 --out artifacts/compare
+	$(TWMR) compare --quick --jobs 2 --vm never --out artifacts/compare   # the HIL variant: make hil / test-guest
 
 # The vcan suite (files tests/test_*vcan*.py, marker vcan) runs inside the guest kernel
 # (the host kernel has no CAN); a skipped or empty vcan suite fails.

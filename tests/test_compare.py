@@ -41,6 +41,8 @@ SMALL = [
     "0.3",
     "--jobs",
     "2",
+    "--vm",
+    "never",  # the firmware-over-CAN variant stays skipped here (tests/test_hil_vcan.py covers it in the guest)
 ]
 
 

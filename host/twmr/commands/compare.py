@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 from .. import guest
@@ -197,13 +198,13 @@ def _remove_stale_report(out_dir: Path) -> None:
 def _in_guest(args: argparse.Namespace, cfg: CompareConfig, jobs: int, cache_dir: Path | None, out_dir: Path,
               argv: list[str] | None) -> int:  # fmt: skip
     """Everything but the firmware over CAN here (cached), then the same command in the vcan guest."""
-    if cache_dir is None:
-        raise UsageError("--no-cache with the firmware over CAN in the guest would compute everything twice; "
-                         "drop --no-cache or add --no-hil")  # fmt: skip
+    if cache_dir is None:  # --no-cache: a throw-away cache carries the host's runs to the guest
+        with tempfile.TemporaryDirectory(prefix="twmr-compare-cache-") as tmp:
+            return _in_guest(args, cfg, jobs, Path(tmp), out_dir, argv)
     print("twmr: compare: the variants without CAN run here first; the guest then reads them from the cache",
           file=sys.stderr)  # fmt: skip
     run_compare(dataclasses.replace(cfg, hil=False), workers=jobs, cache_dir=cache_dir, argv=argv)
-    given = argv[2:] if argv else []
+    given = [a for a in (argv[2:] if argv else []) if a != "--no-cache"]  # the guest reads the host's runs
     guest_argv = [*guest.strip_options(given, ("--vm", "--result-file", "--out", "--jobs", "--json", "--cache")),
                   "--jobs", "1", "--cache", str(cache_dir.resolve())]  # fmt: skip
     out_dir.parent.mkdir(parents=True, exist_ok=True)  # --out DIR of a report command may be created
