@@ -102,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
         # The controller's own delay tolerance: simulation only, on this side (quick here, slow in the guest).
         controller = {ts: faults.controller_delay_limit(ts, scenarios[0]) for ts in ts_list}
     if guest.needs_vm(args.vm, "socketcan", args.channel):
+        ts_text = ", ".join(f"{t:g}" for t in ts_list)
+        print(f"twmr: faults: building (or reusing) the sanitizer firmware for Ts = {ts_text} ms", file=sys.stderr)
         faults.prepare(ts_list, scenarios)  # build on the host: a compiler in the emulated guest is slow
         argv = sys.argv[2:] if sys.argv[1:2] == ["faults"] else _rebuild_argv(args)
         report = guest.run_command_in_guest("faults", guest.strip_options(argv, ("--vm", "--result-file",
