@@ -482,3 +482,50 @@ def test_fuzzed_argv_is_refused_in_one_line_or_accepted_without_a_traceback(argv
             lines = outcome.stderr.strip().splitlines()
             assert len(lines) == 1 and lines[0].startswith("twmr: error: "), what
         assert _tree(cwd) == [], what
+
+
+# ---- the design-file fuzzer --------------------------------------------------------------------------
+
+_DESIGN_KEYS: dict[str, tuple[str, ...]] = {
+    "plant": ("preset",),
+    "sampling": ("ts_s",),
+    "nominal": ("law", "method", "lqr_weights", "q", "r", "poles"),
+    "sliding": ("enabled", "eta", "k", "delta", "smoothing", "disturbance_estimate"),
+    "actuator": ("torque_limit_nm",),
+    "fixedpoint": ("word_bits", "margin"),
+    "ranges": ("tilt_rad", "s_nms", "velocity_mps"),
+    "formats": ("s", "tilt", "u_e"),
+}
+_TOML_VALUES = (
+    "0", "-1", "1e308", "0.005", "0.5", "nan", "inf", "true", '"relay"', '"lqr"', '"x"', "[]", "[1.0, 2.0]",
+    "[[1.0, 2.0, 3.0]]", "[1, 2, 3, 4, 5, 6]", "16", "32", "31", "{a = 1}", '"table-5.1"', "-0.0", "100",
+)  # fmt: skip
+
+
+@st.composite
+def hostile_design(draw: st.DrawFn) -> str:
+    lines = []
+    for section in draw(st.lists(st.sampled_from(sorted(_DESIGN_KEYS)), min_size=1, max_size=3, unique=True)):
+        lines.append(f"[{section}]")
+        for key in draw(st.lists(st.sampled_from(_DESIGN_KEYS[section]), min_size=1, max_size=2, unique=True)):
+            lines.append(f"{key} = {draw(st.sampled_from(_TOML_VALUES))}")
+    return "\n".join(lines) + "\n"
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+@given(text=hostile_design())
+def test_fuzzed_design_files_are_refused_in_one_line_or_checked(text: str) -> None:
+    with tempfile.TemporaryDirectory(prefix="hostile-") as d:
+        root = Path(d)
+        cwd = root / "cwd"
+        cwd.mkdir()
+        design = root / "fuzzed.toml"
+        design.write_text(text)
+        outcome = run_case(["codegen", "--check", "--design", str(design)], cwd)
+        what = f"design:\n{text}-> exit {outcome.code}\nstderr: {outcome.stderr}"
+        assert "Traceback" not in outcome.stderr, what
+        assert outcome.code in (0, 1, 2), what  # matches, drifts (a valid other design), or refused
+        if outcome.code != 0:
+            lines = outcome.stderr.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("twmr: error: "), what
+        assert _tree(cwd) == [], what
