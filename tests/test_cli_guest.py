@@ -46,6 +46,7 @@ def fake_vm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     d.mkdir()
     (d / "run-in-guest.sh").write_text(_FAKE)
     monkeypatch.setenv("TWMR_VM_DIR", str(d))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))  # the fake boot must not become the estimate
     return d
 
 
@@ -66,6 +67,7 @@ def test_guest_stderr_streams_while_the_guest_runs(fake_vm: Path) -> None:
     assert r.returncode == 3
     assert r.stdout == "stdout of the command\n"
     assert "twmr: step two" in r.stderr
+    assert vm.last_boot() is not None and "at load" in str(vm.last_boot())  # measured, for the next estimate
 
 
 def test_streaming_leaves_no_temp_folder(fake_vm: Path) -> None:
