@@ -179,7 +179,7 @@ def test_bad_input_is_one_line_and_exit_2(argv: list[str], contains: str, capsys
 
 def test_unsupported_plot_format_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["simulate", "case1-rates", *SHORT, "--plot", str(tmp_path / "x.gif")]) == 2
-    _one_error_line(capsys.readouterr().err, contains="unsupported format")
+    _one_error_line(capsys.readouterr().err, contains="use a file name ending in .png")
 
 
 def test_argparse_errors_are_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
@@ -240,3 +240,127 @@ def test_help_texts_teach_the_options(capsys: pytest.CaptureFixture[str]) -> Non
         cli.main(["simulate", "--help"])
     text = capsys.readouterr().out
     assert "FILE-<controller>.csv" in text and "exit codes" in text
+
+
+def test_design_on_the_eq_5_1_robot_uses_its_own_parameters(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--plant", "eq-5.1-robot"]) == 0
+    params = capsys.readouterr().out.splitlines()[1]
+    assert "mw_kg=0.5," in params and "mb_kg=7," in params, params
+
+
+def test_param_overrides_one_value_of_the_preset_and_keeps_the_rest(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--plant", "eq-5.1-robot", "--param", "mw_kg=1"]) == 0
+    params = capsys.readouterr().out.splitlines()[1]
+    assert "mw_kg=1," in params and "mb_kg=7," in params, params
+
+
+def test_unknown_option_hint_names_the_subcommand_help_and_the_prefix_is_single(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["design", "--no-such-option"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    _one_error_line(err, contains="see 'twmr design --help'")
+    assert err.count("twmr:") == 1, err
+
+
+def test_every_help_ends_with_the_one_exit_code_table(capsys: pytest.CaptureFixture[str]) -> None:
+    from twmr.errors import exit_code_help
+
+    parser = cli.build_parser()
+    sub = cli._subparser(parser, "design")
+    assert sub is not None
+    for name in ("codegen", "compare", "design", "faults", "flash", "hil", "pil", "replay", "scenarios", "simulate"):
+        sp = cli._subparser(parser, name)
+        assert sp is not None
+        assert sp.format_help().rstrip().endswith(exit_code_help()), name
+
+
+def test_help_examples_name_only_existing_scenarios() -> None:
+    import re
+
+    from twmr.scenarios import SCENARIOS
+
+    parser = cli.build_parser()
+    for name in ("compare", "design", "faults", "hil", "pil", "replay", "simulate", "verify"):
+        sp = cli._subparser(parser, name)
+        assert sp is not None
+        text = f"{sp.description}\n{sp.epilog}"  # the raw examples (option help is wrapped at hyphens)
+        for found in re.findall(r"\b(case\d-[a-z0-9-]+|setpoint-[a-z]+)\b", text):
+            assert found in SCENARIOS, f"twmr {name} --help names unknown scenario {found!r}"
+
+
+def test_design_file_shows_what_the_firmware_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--design", "design/default.toml"]) == 0
+    out = capsys.readouterr().out
+    assert "K at Ts = 5 ms" in out
+    assert "continuous bound (eq. 4.45): eta >= 0.3458" in out
+    assert "sampled limit: eta < delta (2/Ts - k) = 1.985" in out
+    assert "s               2^-28" in out  # the fixed-point format of s
+
+
+def test_design_file_json_has_both_eta_bounds_and_the_formats(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--design", "design/default.toml", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["eta_bounds"]["sampled_limit"] == pytest.approx(0.005 * (2 / 0.005 - 3))
+    assert rep["eta_bounds"]["continuous_eq_4_45"] == pytest.approx(0.3458, abs=1e-4)
+    assert rep["fixed_point"]["signals"]["s"]["frac_bits"] == 28
+    assert len(rep["K_discrete"]) == 2 and len(rep["K_discrete"][0]) == 6
+
+
+def test_design_file_refuses_options_it_would_ignore(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["design", "--design", "design/default.toml", "--eta", "1"]) == 2
+    _one_error_line(capsys.readouterr().err, contains="drop --eta")
+
+
+def test_codegen_check_ignores_the_path_of_an_identical_design(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    copy = tmp_path / "same.toml"
+    copy.write_text((Path(__file__).resolve().parents[1] / "design" / "default.toml").read_text())
+    assert cli.main(["codegen", "--check", "--design", str(copy)]) == 0
+
+
+def test_codegen_check_shows_the_diff_of_real_drift(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    changed = tmp_path / "changed.toml"
+    changed.write_text("[sliding]\neta = 0.25\n")
+    assert cli.main(["codegen", "--check", "--design", str(changed)]) == 1
+    cap = capsys.readouterr()
+    assert "-eta M[0][0]" in cap.out and cap.out.count("\n+") >= 1  # a unified diff of the gain tables
+    _one_error_line(cap.err, contains="differ from what")
+
+
+def test_bitrate_reaches_python_can(monkeypatch: pytest.MonkeyPatch) -> None:
+    import can
+
+    from twmr.commands import hil as hil_cmd
+
+    seen: dict[str, object] = {}
+
+    def fake_run_hil(*_: object, **kw: object) -> None:
+        seen.update(can.util.load_config(config={"interface": kw["interface"], "channel": kw["channel"]}))
+        raise KeyboardInterrupt  # stop here: the bus is what this test is about
+
+    monkeypatch.setenv("CAN_BITRATE", "")  # restored (unset) after the test; empty = not set for python-can
+    monkeypatch.setattr(hil_cmd, "run_hil", fake_run_hil)
+    argv = ["hil", "case3-matched", "--interface", "virtual", "--channel", "x", "--bitrate", "250000", "--no-firmware"]
+    assert cli.main(argv) == 130
+    assert seen["bitrate"] == 250000
+
+
+def test_plot_titles_name_the_scenarios_own_thesis_figures() -> None:
+    from twmr.plots import THESIS_FIGURES, panel_title
+    from twmr.scenarios import SCENARIOS
+
+    assert panel_title("case3-unmatched", "tilt", "tilt angle x1") == "tilt angle x1 (Figure 5.28)"
+    assert panel_title("case1-position-yaw", "yaw", "yaw angle x5") == "yaw angle x5 (Figure 5.3)"
+    assert panel_title("setpoint-step", "tilt", "tilt angle x1") == "tilt angle x1"  # not in the thesis
+    import re
+
+    for name, figs in THESIS_FIGURES.items():
+        m = re.search(r"Figures? 5\.(\d+)(?:-5\.(\d+))?", SCENARIOS[name].source)
+        assert m, name
+        first, last = int(m.group(1)), int(m.group(2) or m.group(1))
+        for fig in figs.values():  # every figure named is one the scenario's own source lists
+            assert first <= int(fig.removeprefix("Figure 5.")) <= last, (name, fig)

@@ -7,9 +7,13 @@ exit 2) instead of argparse's usage dump, so the messages name the option.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 import warnings
-from dataclasses import fields
+from collections.abc import Iterable, Iterator
+from dataclasses import fields, replace
+from pathlib import Path
 from typing import Any
 
 from ..design import SMOOTHINGS, THESIS_Q, THESIS_R, DisturbanceBounds, OismcDesign, design
@@ -18,6 +22,15 @@ from ..model import PRESETS, Params, Plant, plant
 from ..scenarios import SCENARIOS, THESIS_SCENARIOS
 
 PARAM_NAMES = tuple(f.name for f in fields(Params))
+
+#: The one seed default of every command with a ``--seed`` (random vectors, fault injectors).
+DEFAULT_SEED = 1
+#: The longest run any command accepts (simulated seconds): longer ones are refused before work starts.
+MAX_DURATION_S = 3600.0
+#: The most output samples a simulation keeps per controller (duration / dt): about 100 MB of float64.
+MAX_SAMPLES = 1_000_000
+#: The most random vectors one ``verify`` / ``pil`` run takes (memory of the vectorised twin).
+MAX_VECTORS = 10_000_000
 _DEFAULT_BOUNDS = DisturbanceBounds()
 
 
@@ -38,6 +51,110 @@ def parse_float(option: str, text: str, *, positive: bool = False) -> float:
     return value
 
 
+def seed_type(text: str) -> int:
+    """argparse ``type=`` of ``--seed``: a whole number 0 <= seed < 2**32."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in 0..4294967295, got {value}")
+    return value
+
+
+def count_type(limit: int) -> Any:
+    """argparse ``type=`` of a count: a whole number 0 <= n <= ``limit``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not 0 <= value <= limit:
+            raise argparse.ArgumentTypeError(f"must be in 0..{limit}, got {value}")
+        return value
+
+    return parse
+
+
+def duration_type(text: str) -> float:
+    """argparse ``type=`` of ``--duration``: seconds, 0 < s <= ``MAX_DURATION_S``."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0 < value <= MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"must be in (0, {MAX_DURATION_S:g}] s, got {text}")
+    return value
+
+
+def positive_number_type(text: str) -> float:
+    """argparse ``type=``: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def positive_seconds_type(text: str) -> float:
+    """argparse ``type=`` of a timeout: seconds, 0 < s <= ``MAX_DURATION_S``."""
+    value = positive_number_type(text)
+    if value > MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_DURATION_S:g} s, got {text}")
+    return value
+
+
+def check_input_file(option: str, path: Path, suffixes: tuple[str, ...] | None = None) -> None:
+    """Refuse (UsageError) an input path that is missing, a folder, unreadable or of a wrong suffix."""
+    if not path.exists():
+        raise UsageError(f"{option} {str(path)!r}: no such file")
+    if path.is_dir():
+        raise UsageError(f"{option} {str(path)!r} is a folder, expected a file")
+    if not os.access(path, os.R_OK):
+        raise UsageError(f"{option} {str(path)!r}: not readable")
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {str(path)!r}: expected a file ending in {', '.join(suffixes)}")
+
+
+@contextlib.contextmanager
+def atomic_output(path: Path) -> Iterator[Path]:
+    """A temp name beside ``path`` (same suffix) to write; renamed onto ``path`` only when the block succeeds.
+
+    Ctrl-C or an error mid-write leaves neither half a file nor the temp file.
+    """
+    tmp = path.with_name(f".{path.stem}.twmr-tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def print_written(paths: Iterable[Path | str | None]) -> None:
+    """The closing lines of a command that wrote files: one ``wrote: PATH`` each."""
+    for p in paths:
+        if p is not None:
+            print(f"wrote: {p}")
+
+
+def check_output_file(option: str, path: Path, suffixes: tuple[str, ...] | None = None) -> None:
+    """Refuse (UsageError) an output path whose folder does not exist, that is a folder, or has a wrong suffix.
+
+    Output folders are never created implicitly (only ``--out DIR`` of report commands does).
+    """
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise UsageError(f"{option} {str(path)!r}: use a file name ending in {', '.join(suffixes)}")
+    if path.is_dir():
+        raise UsageError(f"{option} {str(path)!r} is a folder, expected a file name")
+    if not path.parent.is_dir():
+        raise UsageError(f"{option} {str(path)!r}: folder {str(path.parent)!r} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise UsageError(f"{option} {str(path)!r}: folder {str(path.parent)!r} is not writable")
+
+
 def parse_vector(option: str, text: str, n: int) -> tuple[float, ...]:
     """A comma-separated list of exactly ``n`` finite floats."""
     parts = [p for p in text.replace(" ", "").split(",") if p != ""]
@@ -46,8 +163,13 @@ def parse_vector(option: str, text: str, n: int) -> tuple[float, ...]:
     return tuple(parse_float(option, p) for p in parts)
 
 
-def parse_params(items: list[str] | None) -> Params:
-    """Table 5.1 parameters with ``NAME=VALUE`` overrides applied (validated by ``Params``)."""
+def parse_params(items: list[str] | None, base: Params | None = None) -> Params | None:
+    """``base`` (default: Table 5.1) with the ``NAME=VALUE`` overrides applied; None when there are none.
+
+    None lets the plant preset keep its own parameters (``eq-5.1-robot`` is not the Table 5.1 robot).
+    """
+    if not items:
+        return None
     values: dict[str, float] = {}
     for item in items or []:
         name, sep, text = item.partition("=")
@@ -57,7 +179,7 @@ def parse_params(items: list[str] | None) -> Params:
         if name not in PARAM_NAMES:
             raise UsageError(f"--param: unknown parameter {name!r}; known: {', '.join(PARAM_NAMES)}")
         values[name] = parse_float(f"--param {name}", text)
-    return Params(**values)
+    return replace(base or Params(), **values)
 
 
 def add_plant_options(p: argparse.ArgumentParser) -> None:
@@ -73,7 +195,8 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
         action="append",
         metavar="NAME=VALUE",
         help=(
-            "override one Table 5.1 parameter (repeatable), SI units: "
+            "override one parameter of the preset's robot (repeatable; the others keep the preset's values), "
+            "SI units: "
             + ", ".join(PARAM_NAMES)
             + ". On 'table-5.1' it changes the nonlinear plant and its linearisation; on 'thesis-eq-5.1' the "
             "printed A, B stay (only parameter-variation scenarios use the parameters). Example: "
@@ -150,8 +273,9 @@ def add_design_options(p: argparse.ArgumentParser) -> None:
 
 def build_plant(args: argparse.Namespace) -> Plant:
     """The plant preset of ``args.plant`` with the ``--param`` overrides."""
-    params = parse_params(args.param)
-    pl = plant(args.plant, params)
+    preset = plant(args.plant)
+    params = parse_params(args.param, preset.params)
+    pl = preset if params is None else plant(args.plant, params)
     if args.param and not pl.nonlinear:
         warnings.warn(
             f"--param on '{pl.name}' keeps the printed A and B; only parameter-variation scenarios use it",
@@ -195,6 +319,16 @@ def _non_negative(option: str, text: str) -> float:
 def make_design(pl: Plant, kwargs: dict[str, Any], *, nominal: str, sliding: bool) -> OismcDesign:
     """``design`` with the parsed options (one place, so both commands agree)."""
     return design(pl, nominal=nominal, sliding=sliding, **kwargs)  # type: ignore[arg-type]
+
+
+def add_scenario_option(p: argparse.ArgumentParser, what: str, *, dest: str = "scenarios") -> None:
+    """``--scenario NAME [NAME ...]`` (repeatable): the one spelling of a scenario selection.
+
+    ``--scenarios`` is accepted too (the older spelling of some commands), hidden from the help.
+    """
+    p.add_argument("--scenario", dest=dest, action="extend", nargs="+", metavar="NAME",
+                   help=f"{what}; repeatable, see 'twmr scenarios'")  # fmt: skip
+    p.add_argument("--scenarios", dest=dest, action="extend", nargs="+", help=argparse.SUPPRESS)
 
 
 def selected_scenarios(scenario: list[str] | None, no_scenarios: bool) -> tuple[str, ...]:

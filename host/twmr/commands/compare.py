@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+import tempfile
 from pathlib import Path
 
+from .. import guest
 from ..compare import (
     DEFAULT_MAP_AMPLITUDE,
     DEFAULT_MAP_ETA,
@@ -14,6 +17,7 @@ from ..compare import (
     DEFAULT_TS_GRID_MS,
     DEFAULT_WORD_GRID,
     VARIANTS,
+    CompareConfig,
     cpu_count,
     default_cache_dir,
     make_config,
@@ -21,9 +25,8 @@ from ..compare import (
 )
 from ..errors import UsageError
 from ..report import check_out_dir, finite, write_report
-from ..scenarios import SCENARIOS
 from ..simulate import warn_design_eta
-from ._common import parse_float
+from ._common import add_scenario_option, parse_float, print_written
 
 _DESCRIPTION = """\
 What does implementing the thesis controller on a microcontroller cost?
@@ -48,11 +51,10 @@ keyed by the design, the scenario and the code, so an interrupted run resumes.
 examples:
   twmr compare --quick                                   # one scenario, small sweeps (~1 min)
   twmr compare                                           # everything (a few minutes on 2 cores)
-  twmr compare --scenarios case3-matched case4-place --plant thesis-eq-5.1
-  twmr compare --quick --ts-grid 1,2,5,10 --word-grid 14,16,32 --out out/small
+  twmr compare --scenario case3-matched case4-place --plant thesis-eq-5.1
+  twmr compare --quick --ts-grid-ms 1,2,5,10 --word-grid 14,16,32 --out out/small
   bash hil/vm/run-in-guest.sh --rwdir out -- .venv/bin/twmr compare --quick   # with the HIL over vcan
-exit codes: 0 ok (unstable variants are results), 2 bad input (unknown scenario, empty sweep,
-Ts out of range, --out is a file)
+
 """
 
 
@@ -68,20 +70,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "--scenarios",
-        nargs="+",
-        metavar="NAME",
-        default=None,
-        help="scenarios to compare (default: every thesis scenario; --quick: case3-matched). Known: "
-        + ", ".join(SCENARIOS),
-    )
+    add_scenario_option(p, "scenarios to compare (default: every thesis scenario; --quick: case3-matched)")
     p.add_argument(
         "--plant", default=None, metavar="PRESET", help="plant preset (default: the design file's, table-5.1)"
     )
     p.add_argument("--design", default=None, metavar="FILE.toml", help="design file (default: design/default.toml)")
     p.add_argument(
+        "--ts-ms",
         "--ts",
+        dest="ts",
         default=None,
         metavar="MS",
         help="sample time of the main comparison in ms, 1-20 (default: the design's)",
@@ -93,9 +90,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-cache", action="store_true", help="recompute everything and store nothing")
     p.add_argument("--cache", default=None, metavar="DIR", help=f"cache folder (default: {default_cache_dir()})")
     p.add_argument("--no-hil", action="store_true", help="do not try the firmware-over-CAN variant")
+    p.add_argument("--vm", choices=("auto", "always", "never"), default="auto",
+                   help="run the firmware-over-CAN variant inside the vcan guest kernel: auto = when this kernel "
+                   "has no CAN (the other variants run here first; the guest reads them from the cache)")  # fmt: skip
+    p.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)  # used by the guest re-run
     g = p.add_argument_group("sweep grids (comma-separated)")
     g.add_argument(
+        "--ts-grid-ms",
         "--ts-grid",
+        dest="ts_grid",
         default=None,
         metavar="MS,...",
         help="sample times in ms, 0.5-20 (default " + ",".join(f"{v:g}" for v in DEFAULT_TS_GRID_MS) + ")",
@@ -155,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
     jobs = cpu_count() if args.jobs is None else int(parse_float("--jobs", args.jobs, positive=True))
     if args.jobs is not None and (jobs < 1 or float(args.jobs) != jobs):
         raise UsageError(f"--jobs must be a whole number >= 1, got {args.jobs}")
+    if jobs > 4 * cpu_count():
+        raise UsageError(f"--jobs {jobs}: more than 4 workers per core ({cpu_count()} here) only adds memory")
     cfg = make_config(
         scenarios=args.scenarios,
         plant=args.plant,
@@ -171,19 +176,68 @@ def run(args: argparse.Namespace) -> int:
     warn_design_eta(cfg.design, None, cfg.scenarios)  # eq. 4.45 against each scenario's own disturbances
     cache_dir = None if args.no_cache else (Path(args.cache) if args.cache else default_cache_dir())
     argv = ["twmr", "compare", *sys.argv[2:]] if sys.argv[1:2] == ["compare"] else None
+    if cfg.hil and guest.needs_vm(args.vm, "socketcan", cfg.hil_channel):
+        return _in_guest(args, cfg, jobs, cache_dir, out_dir, argv)
     res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv)
+    _remove_stale_report(out_dir)
     files = write_report(res, out_dir)
-    if args.json:
-        print(json.dumps(finite(res.doc), indent=1))
+    if args.result_file is not None:  # inside the guest: the host prints the summary
+        args.result_file.write_text(json.dumps(finite(res.doc)))
         return 0
+    return _summary(args, finite(res.doc), files)
+
+
+def _remove_stale_report(out_dir: Path) -> None:
+    """The figures and report files of an earlier run in ``out_dir`` (so none survives this one)."""
+    for name in ("report.md", "report.html", "compare.json"):
+        (out_dir / name).unlink(missing_ok=True)
+    figures = out_dir / "figures"
+    if figures.is_dir():
+        for f in figures.glob("*.png"):
+            f.unlink()
+
+
+def _in_guest(args: argparse.Namespace, cfg: CompareConfig, jobs: int, cache_dir: Path | None, out_dir: Path,
+              argv: list[str] | None) -> int:  # fmt: skip
+    """Everything but the firmware over CAN here (cached), then the same command in the vcan guest."""
+    if cache_dir is None:  # --no-cache: a throw-away cache carries the host's runs to the guest
+        with tempfile.TemporaryDirectory(prefix="twmr-compare-cache-") as tmp:
+            return _in_guest(args, cfg, jobs, Path(tmp), out_dir, argv)
+    print("twmr: compare: the variants without CAN run here first; the guest then reads them from the cache",
+          file=sys.stderr)  # fmt: skip
+    run_compare(dataclasses.replace(cfg, hil=False), workers=jobs, cache_dir=cache_dir, argv=argv)
+    given = [a for a in (argv[2:] if argv else []) if a != "--no-cache"]  # the guest reads the host's runs
+    guest_argv = [*guest.strip_options(given, ("--vm", "--result-file", "--out", "--jobs", "--json", "--cache")),
+                  "--jobs", "1", "--cache", str(cache_dir.resolve())]  # fmt: skip
+    out_dir.parent.mkdir(parents=True, exist_ok=True)  # --out DIR of a report command may be created
+    doc = guest.run_command_in_guest("compare", guest_argv, {}, folders={"--out": out_dir})
+    files = {k: str(out_dir / Path(v).name) for k, v in (doc.get("files") or {}).items() if k != "figure_list"}
+    return _summary(args, doc, files)
+
+
+def _summary(args: argparse.Namespace, doc: dict, files: dict[str, str]) -> int:
+    hil = doc.get("hil") or {}
+    if not hil.get("available"):
+        print(f"twmr: warning: the firmware-over-CAN variant was skipped: {hil.get('reason')}", file=sys.stderr)
+    else:
+        for name, entry in (doc.get("scenarios") or {}).items():
+            h = (entry.get("variants") or {}).get("hil") or {}
+            if h.get("status") in ("failed", "skipped"):
+                print(f"twmr: warning: the firmware-over-CAN run of {name} {h['status']}: {h.get('reason')}",
+                      file=sys.stderr)  # fmt: skip
+    if args.json:
+        print(json.dumps(doc, indent=1))
+        return 0
+    res_doc = doc
     for key in ("ts", "q", "firmware"):
-        line = res.doc["analysis"]["sentences"].get(key)
+        line = res_doc["analysis"]["sentences"].get(key)
         if line:
             print(f"- {line}")
-    r = res.doc["runs"]
+    r = res_doc["runs"]
     print(
         f"runs: {r['total']} ({r['computed']} computed, {r['cached']} cached) on {r['workers']} worker(s), "
         f"{r['wall_s']:.1f} s"
     )
     print(f"report: {files['html']} (and {files['markdown']}); numbers: {files['json']}")
+    print_written([files["html"], files["markdown"], files["json"], files["figures"]])
     return 0

@@ -10,6 +10,7 @@ from pathlib import Path
 from .. import faults, guest
 from ..errors import UsageError
 from ..faultbus import FaultSpec
+from ._common import DEFAULT_SEED, add_scenario_option, check_output_file, duration_type, print_written, seed_type
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,16 +35,19 @@ def register(sub: argparse._SubParsersAction) -> None:
             "examples:\n"
             "  twmr faults --quick                       # the reduced matrix CI runs (~2 min in the guest)\n"
             "  twmr faults --json --markdown out/faults.md\n"
-            "  twmr faults --scenarios case1-rates --specs 'drop=0.02' 'burst=20ms@1s'\n"
-            "  twmr faults --limits --ts 5,10 --no-matrix\n"
+            "  twmr faults --scenario case1-rates --specs 'drop=0.02' 'burst=20ms@1s'\n"
+            "  twmr faults --limits --ts-ms 5,10 --no-matrix\n"
         ),
     )
     p.add_argument("--quick", action="store_true", help="the reduced matrix (one scenario, each kind once, 1.5 s)")
-    p.add_argument("--scenarios", nargs="+", metavar="NAME", help="scenarios (default: quick 1, full 2)")
+    add_scenario_option(p, "scenarios (default: quick 1, full 2)")
     p.add_argument("--specs", nargs="+", metavar="SPEC", help="run these fault specs instead of the matrix")
-    p.add_argument("--ts", default="5", metavar="MS,...", help="sample times in ms (default 5, the design's)")
-    p.add_argument("--duration", type=float, metavar="S", help="per run (default: quick 1.5 s, full 3 s)")
-    p.add_argument("--seed", type=int, default=1, help="seed of the fault RNGs (default 1)")
+    p.add_argument("--ts-ms", "--ts", dest="ts", default="5", metavar="MS,...",
+                   help="sample times in ms (default 5, the design's)")  # fmt: skip
+    p.add_argument("--duration", type=duration_type, metavar="S",
+                   help="simulated seconds per run (default: quick 1.5, full 3)")  # fmt: skip
+    p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
+                   help=f"seed of the fault RNGs (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument("--limits", action="store_true", help="also search the largest drop rate and delay per Ts")
     p.add_argument("--no-matrix", action="store_true", help="with --limits: only the limit search")
     p.add_argument("--channel", default="vcan0", help="vcan channel (default vcan0)")
@@ -91,13 +95,15 @@ def run(args: argparse.Namespace) -> int:
     if args.no_matrix and not args.limits:
         raise UsageError("--no-matrix without --limits leaves nothing to run")
     matrix = _matrix(args)
-    if args.markdown is not None and args.markdown.is_dir():
-        raise UsageError(f"--markdown {args.markdown} is a directory, expected a file name")
+    if args.markdown is not None:
+        check_output_file("--markdown", args.markdown, (".md", ".markdown"))
     controller: faults.DelayLimits = {}
     if args.limits and args.result_file is None:
         # The controller's own delay tolerance: simulation only, on this side (quick here, slow in the guest).
         controller = {ts: faults.controller_delay_limit(ts, scenarios[0]) for ts in ts_list}
     if guest.needs_vm(args.vm, "socketcan", args.channel):
+        ts_text = ", ".join(f"{t:g}" for t in ts_list)
+        print(f"twmr: faults: building (or reusing) the sanitizer firmware for Ts = {ts_text} ms", file=sys.stderr)
         faults.prepare(ts_list, scenarios)  # build on the host: a compiler in the emulated guest is slow
         argv = sys.argv[2:] if sys.argv[1:2] == ["faults"] else _rebuild_argv(args)
         report = guest.run_command_in_guest("faults", guest.strip_options(argv, ("--vm", "--result-file",
@@ -105,7 +111,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         report = _run_here(args, matrix, scenarios, ts_list, duration)
         if args.markdown is not None:
-            args.markdown.parent.mkdir(parents=True, exist_ok=True)
             args.markdown.write_text(report["markdown"] + "\n\n" + report.get("limits_markdown", "") + "\n")
         if args.result_file is not None:
             args.result_file.write_text(json.dumps(report))
@@ -115,10 +120,13 @@ def run(args: argparse.Namespace) -> int:
         report["limits_markdown"] = faults.limits_table(limits, controller)
         if args.markdown is not None:
             args.markdown.write_text(report["markdown"] + "\n\n" + report["limits_markdown"] + "\n")
+    if args.result_file is not None:
+        return 1 if report["problems"] else 0  # inside the guest: the host prints the report
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps({**report, "files": [str(args.markdown)] if args.markdown else []}, indent=2))
     else:
         print(_report_text(report))
+        print_written([args.markdown])
     return 1 if report["problems"] else 0
 
 
@@ -149,11 +157,11 @@ def _run_here(args: argparse.Namespace, matrix: list[tuple[str, str, str]], scen
 
 
 def _rebuild_argv(args: argparse.Namespace) -> list[str]:
-    argv = ["--ts", args.ts, "--seed", str(args.seed), "--channel", args.channel]
+    argv = ["--ts-ms", args.ts, "--seed", str(args.seed), "--channel", args.channel]
     if args.quick:
         argv.append("--quick")
     if args.scenarios:
-        argv += ["--scenarios", *args.scenarios]
+        argv += ["--scenario", *args.scenarios]
     if args.specs:
         argv += ["--specs", *args.specs]
     if args.duration is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -18,6 +19,18 @@ from ..model import PRESETS
 from ..protocol import Fault, Mode
 from ..scenarios import SCENARIOS, scenario
 from ..simulate import warn_design_eta
+from ..vm import _check_channel
+from ._common import (
+    DEFAULT_SEED,
+    MAX_DURATION_S,
+    atomic_output,
+    check_input_file,
+    check_output_file,
+    duration_type,
+    positive_seconds_type,
+    print_written,
+    seed_type,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "  twmr hil case3-matched --plot out/hil.png\n"
             "  twmr hil case1-tilt-large --mode realtime --json\n"
             "  twmr hil case3-matched --interface socketcan --channel can0 --no-firmware   # a real board\n"
+            "  twmr hil case3-matched --interface slcan --channel /dev/ttyACM0 --bitrate 500000 --no-firmware\n"
             "  twmr hil case3-matched --duration 3 --faults drop=0.01,burst=40ms@2s --seed 7 --log out/f.log\n\n"
             "faults (docs/faults.md): --faults SPEC injects them between the host and the bus (lockstep only);\n"
             "the firmware model then predicts every frame the firmware sends, and the report counts what\n"
@@ -54,9 +68,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--design", type=Path, help="design TOML of the firmware (default design/default.toml)")
     p.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
     p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
+    p.add_argument("--bitrate", type=int, metavar="BIT/S",
+                   help="bus bitrate for python-can interfaces that set it (slcan, pcan, kvaser, ...), e.g. 500000; "
+                   "SocketCAN sets it outside: ip link set can0 type can bitrate 500000")  # fmt: skip
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default lockstep")
-    p.add_argument("--duration", type=float, metavar="S", help="override the scenario duration")
-    p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="lockstep wait per torque frame (1 s)")
+    p.add_argument("--duration", type=duration_type, metavar="S",
+                   help=f"simulated seconds instead of the scenario's (at most {MAX_DURATION_S:g})")  # fmt: skip
+    p.add_argument("--timeout", type=positive_seconds_type, default=1.0, metavar="S",
+                   help="lockstep wait per torque frame in s (default 1)")  # fmt: skip
     p.add_argument("--firmware", type=Path, default=DEFAULT_FIRMWARE, help="Linux firmware executable to start")
     p.add_argument("--no-firmware", action="store_true", help="do not start a firmware: a board is on the bus")
     p.add_argument("--vm", choices=("auto", "always", "never"), default="auto",
@@ -66,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", type=Path, help="PNG of the responses, torques and sliding variables")
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below and docs/faults.md)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fault injector's RNGs (default 0)")
+    p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
+                   help=f"seed of the fault injector's RNGs (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument("--fault-events", type=Path, metavar="FILE", help="JSON lines of every action of the injector")
     p.add_argument("--on-fault", choices=("stop", "clear", "continue"), default="stop",
                    help="when the firmware latches FAULT: end the run (default), clear it and enable "
@@ -90,11 +110,17 @@ def _in_guest(args: argparse.Namespace, argv: list[str]) -> int:
     """Re-run this command inside the guest; outputs come back through a shared folder."""
     outputs = {opt: getattr(args, opt[2:].replace("-", "_")) for opt in _OUTPUTS}
     report = guest.run_command_in_guest("hil", argv, outputs)
+    _print_report(args, report, [p for p in outputs.values() if p is not None])
+    return _status(report)
+
+
+def _print_report(args: argparse.Namespace, report: dict, written: list[Path]) -> None:
+    """The table (or JSON, with ``files``), then the paths of what this run wrote."""
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps({**report, "files": [str(p) for p in written]}, indent=2))
     else:
         print(_table(report))
-    return _status(report)
+        print_written(written)
 
 
 def _status(report: dict) -> int:
@@ -183,16 +209,41 @@ def _report(res: HilResult) -> dict:
     return d
 
 
+#: The frame-log formats ``--log`` writes (python-can picks the writer from the suffix).
+LOG_SUFFIXES = (".log", ".asc", ".blf")
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every output path is writable where asked, before any build or guest boot (no folder is created)."""
+    from ..plots import FORMATS
+
+    for option, suffixes in (("--log", LOG_SUFFIXES), ("--csv", (".csv",)), ("--plot", FORMATS),
+                             ("--fault-events", (".jsonl", ".json"))):  # fmt: skip
+        path = getattr(args, option[2:].replace("-", "_"))
+        if path is not None:
+            check_output_file(option, path, suffixes)
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.duration is not None and not args.duration > 0:
-        raise UsageError(f"--duration must be positive, got {args.duration}")
-    if args.timeout <= 0:
-        raise UsageError(f"--timeout must be positive, got {args.timeout}")
-    for path in (args.log, args.csv, args.plot):
-        if path is not None and path.is_dir():
-            raise UsageError(f"{path} is a directory, expected a file name")
-    if args.log is not None and args.log.suffix not in (".log", ".asc", ".blf"):
-        raise UsageError(f"--log {args.log}: use a .log (candump), .asc or .blf file name")
+    check_outputs(args)
+    if args.bitrate is not None:
+        if args.interface == "socketcan":
+            raise UsageError(f"--bitrate: SocketCAN sets the bitrate outside the program: "
+                             f"ip link set {args.channel} type can bitrate {args.bitrate}")  # fmt: skip
+        if not 10_000 <= args.bitrate <= 1_000_000:
+            raise UsageError(f"--bitrate {args.bitrate}: classic CAN runs at 10000-1000000 bit/s")
+        # python-can takes a bitrate it is not given from CAN_BITRATE (can.util.load_config): no transport change.
+        os.environ["CAN_BITRATE"] = str(args.bitrate)
+    if args.interface == "socketcan":
+        try:
+            _check_channel(args.channel)
+        except ValueError as exc:
+            raise UsageError(f"--channel: {exc}") from None
+    if not args.no_firmware and args.firmware != DEFAULT_FIRMWARE:
+        check_input_file("--firmware", args.firmware)
+        if not os.access(args.firmware, os.X_OK):
+            raise UsageError(f"--firmware {str(args.firmware)!r}: not executable")
+    df = load_design(args.design)  # a bad design fails here, in one line, before any build or boot
     if args.faults is not None:
         FaultSpec.parse(args.faults)  # a malformed spec fails here, in one line, before any guest boots
         if args.mode != "lockstep":
@@ -200,15 +251,19 @@ def run(args: argparse.Namespace) -> int:
         if args.no_firmware:
             raise UsageError("--faults needs a firmware the runner starts (--no-firmware is a board on the bus)")
     if args.build_only:
-        print(firmware_for(scenario_design(load_design(args.design), scenario(args.scenario))))
+        print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
     if _needs_vm(args):
         if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
             # Build on the host: a compiler inside the emulated guest is slow.
-            firmware_for(scenario_design(load_design(args.design), scenario(args.scenario)))
+            print(f"twmr: firmware: building (or reusing) the build of {df.source}", file=sys.stderr)
+            print(f"twmr: firmware: {firmware_for(scenario_design(df, scenario(args.scenario)))}", file=sys.stderr)
         argv = [a for a in sys.argv[2:]] if sys.argv[1:2] == ["hil"] else _rebuild_argv(args)
         return _in_guest(args, _strip_vm(argv))
     warn_design_eta(load_design(args.design), args.plant, [args.scenario])  # eq. 4.45 vs this scenario
+    if guest.progress_wanted():
+        dur = f"{args.duration:g} s" if args.duration else f"{scenario(args.scenario).duration_s:g} s (the scenario's)"
+        print(f"twmr: hil {args.scenario}: {dur} {args.mode} over {args.interface}:{args.channel}", file=sys.stderr)
     res = run_hil(
         args.scenario,
         plant_preset=args.plant,
@@ -220,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         timeout_s=args.timeout,
         log_path=args.log,
-        progress=sys.stderr.isatty() and not args.json,
+        progress=guest.progress_wanted(),
         faults=args.faults,
         seed=args.seed,
         events_path=args.fault_events,
@@ -228,17 +283,22 @@ def run(args: argparse.Namespace) -> int:
     )
     report = _report(res)
     if args.csv is not None:
-        res.sim.write_csv(args.csv)
+        with atomic_output(args.csv) as tmp:
+            res.sim.write_csv(tmp)
     if args.plot is not None:
         from ..plots import save_comparison
 
-        save_comparison([res.sim], args.plot, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")
+        with atomic_output(args.plot) as tmp:
+            save_comparison([res.sim], tmp, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")
     if args.result_file is not None:
         args.result_file.write_text(json.dumps(report))
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        print(_table(report))
+        return _status_line(res, report)  # the host prints the report and the paths
+    written = [p for p in (args.log, args.csv, args.plot, args.fault_events) if p is not None]
+    _print_report(args, report, written)
+    return _status_line(res, report)
+
+
+def _status_line(res: HilResult, report: dict) -> int:
     if res.mismatches:
         what = "firmware frames differ from the model" if res.faults else "torque frames differ from the twin"
         print(f"twmr: error: {res.mismatches} {what} (first: step {res.mismatch_examples[0].step})",

@@ -11,7 +11,19 @@ from ..comparison import CONTROLLERS, Comparison, compare, header, text_tables, 
 from ..errors import UsageError
 from ..scenarios import SCENARIOS, scenario
 from ..simulate import FIXED_STEP_S, warn_if_eta_below_scenario_bound
-from ._common import add_design_options, add_plant_options, build_plant, design_kwargs, parse_float, parse_vector
+from ._common import (
+    MAX_DURATION_S,
+    MAX_SAMPLES,
+    add_design_options,
+    add_plant_options,
+    atomic_output,
+    build_plant,
+    check_output_file,
+    design_kwargs,
+    parse_float,
+    parse_vector,
+    print_written,
+)
 
 _DESCRIPTION = """\
 Simulate a named scenario (see 'twmr scenarios') in closed loop with each
@@ -57,7 +69,10 @@ examples:
   twmr simulate case3-matched --controller oismc smc lqr --json   # reaching time, chattering
   twmr simulate case3-matched --controller oismc smc --smoothing sign --sample 0.005
   twmr simulate case2-matched --x0=0.3,0,0.5,0,-0.2,0 --x0=-0.3,0,-1,0,0.5,0 --plot out/fig5-18.png
-exit codes: 0 ok, 2 bad input, 3 the simulated robot fell (|tilt| > pi/2) or the solver failed
+
+defaults: the plant 'thesis-eq-5.1' and the thesis gains, continuous (the thesis' own runs);
+'hil' and 'compare' run design/default.toml instead (the 'table-5.1' robot, discrete at 5 ms):
+'twmr design --design design/default.toml' shows it, '--plant table-5.1' simulates that robot.
 """
 )
 
@@ -133,18 +148,14 @@ def _controllers(args: argparse.Namespace, nominal: str) -> list[str]:
     return names
 
 
-def _check_output_folder(option: str, path: Path) -> None:
-    if not path.parent.is_dir():
-        raise UsageError(f"{option} {str(path)!r}: folder {str(path.parent)!r} does not exist")
-
-
 def _write_csvs(cmp: Comparison, path: Path) -> list[str]:
     paths = csv_paths(path, [r.name for r in cmp.runs])
     written = []
     for run in cmp.runs:
         target = paths[run.name]
         try:
-            run.result.write_csv(target)
+            with atomic_output(target) as tmp:
+                run.result.write_csv(tmp)
         except OSError as exc:
             raise UsageError(f"cannot write CSV {str(target)!r}: {exc.strerror or exc}") from None
         written.append(str(target))
@@ -175,8 +186,8 @@ def _sim_kwargs(args: argparse.Namespace, dt: float) -> dict[str, object]:
 def run(args: argparse.Namespace) -> int:
     scen = scenario(args.scenario)
     duration = None if args.duration is None else parse_float("--duration", args.duration, positive=True)
-    if duration is not None and duration > 3600:
-        raise UsageError(f"--duration {duration:g} s is more than an hour; split the run")
+    if duration is not None and duration > MAX_DURATION_S:
+        raise UsageError(f"--duration {duration:g} s is more than {MAX_DURATION_S:g} s; split the run")
     x0s = [parse_vector("--x0", text, 6) for text in args.x0 or []]
     for v in x0s:
         if abs(v[0]) >= math.pi / 2:
@@ -187,14 +198,20 @@ def run(args: argparse.Namespace) -> int:
     scen = with_overrides(scen, duration_s=duration, x0=x0)
     if dt > scen.duration_s / 2:
         raise UsageError(f"--dt {dt:g} s is too coarse for a {scen.duration_s:g} s run")
+    if scen.duration_s / dt > MAX_SAMPLES:
+        raise UsageError(
+            f"--dt {dt:g} s gives {scen.duration_s / dt:.3g} samples over {scen.duration_s:g} s; at most {MAX_SAMPLES}"
+        )
     nominal = args.nominal or scen.nominal
     controllers = _controllers(args, nominal)
     plot = None if args.plot is None else Path(args.plot)
     csv = None if args.csv is None else Path(args.csv)
     if plot is not None:
-        _check_output_folder("--plot", plot)
+        from ..plots import FORMATS
+
+        check_output_file("--plot", plot, FORMATS)
     if csv is not None:
-        _check_output_folder("--csv", csv)
+        check_output_file("--csv", csv, (".csv",))
     pl = build_plant(args)
     kwargs = design_kwargs(args)
     cmp = compare(scen, pl, controllers, nominal=nominal, design_kwargs=kwargs, dt_out_s=dt, sim_kwargs=sim_kwargs)
@@ -217,9 +234,11 @@ def run(args: argparse.Namespace) -> int:
                 )
                 for v in x0s[1:]
             ]
-            save_initial_states([cmp, *extra], plot)
+            with atomic_output(plot) as tmp:
+                save_initial_states([cmp, *extra], tmp)
         else:
-            save_comparison([r.result for r in cmp.runs], plot)
+            with atomic_output(plot) as tmp:
+                save_comparison([r.result for r in cmp.runs], tmp)
         files["plot"] = str(plot)
     if csv is not None:
         files["csv"] = _write_csvs(cmp, csv)
@@ -229,8 +248,5 @@ def run(args: argparse.Namespace) -> int:
     print(header(cmp))
     print()
     print(text_tables(cmp))
-    if files["plot"]:
-        print(f"plot: {files['plot']}")
-    for c in files["csv"]:  # type: ignore[attr-defined]
-        print(f"csv: {c}")
+    print_written([files["plot"], *files["csv"]])  # type: ignore[list-item,misc]
     return 0
