@@ -348,6 +348,7 @@ def run_hil(
     seed: int = 0,
     events_path: Path | None = None,
     on_fault: str = "stop",
+    sample: Path | str | None = None,
 ) -> HilResult:
     """Run ``scenario_name`` with the firmware in the loop.
 
@@ -379,6 +380,8 @@ def run_hil(
     events_path : JSON lines of every action of the fault injector.
     on_fault : what the faulted run does when the firmware latches FAULT: ``stop``,
         ``clear`` (explicit CLEAR_FAULT, then ENABLE) or ``continue``.
+    sample : a ``twmr montecarlo`` sample file (``twmr.mcsample``): the simulated robot's
+        parameters, matched disturbance and IMU biases of that Monte Carlo run.
 
     In lockstep the firmware this starts runs on the simulator's clock
     (``--clock can``): each step sends a SimClock frame, so the watchdog and the
@@ -393,6 +396,13 @@ def run_hil(
         firmware = firmware_for(df)
     ts = df.ts_s
     pl = plant(plant_preset or df.plant)
+    imu_bias = None
+    if sample is not None:  # a Monte Carlo run replayed through the firmware (twmr.mcsample)
+        from .mcsample import load_sample
+
+        if faults is not None:
+            raise UsageError("--sample and --faults cannot be combined")
+        pl, scen, imu_bias = load_sample(sample, pl, scen)
     if faults is not None:
         if mode != "lockstep":
             raise UsageError("faults need --mode lockstep: in real time the firmware's clock makes them unrepeatable")
@@ -405,6 +415,10 @@ def run_hil(
                            events_path=events_path, on_fault=on_fault, telemetry=telemetry,
                            progress=progress)  # fmt: skip
     loop = SampledLoop(pl, scen, ts)
+    if imu_bias is not None:
+        from .mcsample import BiasedSensors
+
+        loop.sensors = BiasedSensors(loop.sensors, imu_bias)  # type: ignore[assignment]
     dur = scen.duration_s if duration_s is None else duration_s
     n = math.floor(dur / ts + 1e-9) + 1
     xs = np.empty((n, 6))

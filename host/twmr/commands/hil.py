@@ -74,6 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--build-only", action="store_true",
         help="build the firmware the scenario runs (case 4: its pole-placement variant), print its path",
     )  # fmt: skip
+    p.add_argument("--sample", type=Path, metavar="FILE.toml",
+                   help="replay a twmr montecarlo sample: plant, disturbance, IMU biases")  # fmt: skip
     p.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)  # used by the guest re-run
     p.set_defaults(func=run)
 
@@ -223,6 +225,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         events_path=args.fault_events,
         on_fault=args.on_fault,
+        sample=args.sample,
     )
     report = _report(res)
     if args.csv is not None:
