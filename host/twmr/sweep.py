@@ -1,11 +1,12 @@
-"""Sweep machinery: many independent simulation jobs on every core, a progress bar, an on-disk resumable cache.
+"""Sweep machinery: many independent simulation jobs on the Dask engine, a progress bar, an on-disk resumable cache.
 
 A ``Job`` is a JSON-able description (``kind`` plus ``params``) of one run;
 its cache key is the SHA-256 of that description together with a
 fingerprint of the code that computes it, so a changed design, scenario,
 sample time or simulator source never reuses a stale result. ``run_jobs``
-looks every job up in the ``Cache`` first, runs the missing ones on a
-``concurrent.futures.ProcessPoolExecutor`` (or inline for one worker) and
+looks every job up in the ``Cache`` first, runs the missing ones on the Dask
+engine of ``twmr.engine`` (a LocalCluster, or an existing scheduler; inline
+for one worker) and
 stores each result the moment it arrives, atomically (temp file plus
 ``os.replace``): an interrupted sweep resumes where it stopped.
 
@@ -16,15 +17,12 @@ A job's result is a ``Outcome``: a JSON-able ``data`` dict (status, metrics,
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
-import signal
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -168,6 +166,7 @@ def run_jobs(
     fingerprint: str = "",
     progress: bool | None = None,
     desc: str = "runs",
+    scheduler: str | None = None,
 ) -> tuple[list[Outcome], SweepStats]:
     """Outcomes of ``jobs`` in order: cached ones read back, the rest computed on ``workers`` processes.
 
@@ -176,11 +175,12 @@ def run_jobs(
     runner : a module-level (picklable) function ``Job -> Outcome``; it must turn expected failures
         into an outcome (status "unstable", ...) rather than raise.
     jobs : the jobs; duplicates (same key) are computed once.
-    workers : processes to use; 1 runs inline in this process.
+    workers : Dask worker processes of the embedded LocalCluster (``twmr.engine``); 1 runs inline here.
     cache : where results are looked up and stored; None computes everything and stores nothing.
     fingerprint : the code fingerprint mixed into every key.
     progress : show a tqdm bar on stderr; None shows it when stderr is a terminal.
     desc : the bar's label.
+    scheduler : an existing Dask scheduler (``tcp://HOST:PORT``) instead of the LocalCluster.
     """
     keys = [j.key(fingerprint) for j in jobs]
     results: dict[str, Outcome] = {}
@@ -206,40 +206,29 @@ def run_jobs(
                 cache.put(key, out)
             bar.update(1)
 
-        if workers <= 1 or len(order) <= 1:
+        if scheduler is None and (workers <= 1 or len(order) <= 1):
             for key in order:
                 done(key, runner(todo[key]))
         else:
-            _run_pool(runner, todo, order, workers, done)
+            _run_pool(runner, todo, order, workers, done, scheduler)
     return [results[k] for k in keys], stats
 
 
-def _ignore_sigint() -> None:
-    """Worker initialiser: Ctrl-C is the parent's to handle (a worker finishes its current job)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _run_pool(
-    runner: Runner, todo: dict[str, Job], order: list[str], workers: int, done: Callable[[str, Outcome], None]
+    runner: Runner,
+    todo: dict[str, Job],
+    order: list[str],
+    workers: int,
+    done: Callable[[str, Outcome], None],
+    scheduler: str | None = None,
 ) -> None:
-    """Run ``order`` on a process pool; on Ctrl-C cancel what has not started, keep what finished, re-raise."""
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint)
-    pending: dict[Future[Outcome], str] = {}
-    try:
-        pending = {pool.submit(_call, runner, todo[k]): k for k in order}
-        while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                done(pending.pop(fut), fut.result())
-    except KeyboardInterrupt:
-        for fut in pending:
-            fut.cancel()
-        # The few jobs already handed to a worker finish; store them so a rerun resumes after them.
-        for fut in list(pending):
-            if not fut.cancelled():
-                # A job that broke while we stop is simply recomputed next time.
-                with contextlib.suppress(Exception):
-                    done(pending.pop(fut), fut.result())
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
+    """Run ``order`` on the Dask engine (``twmr.engine``: a LocalCluster of ``workers`` or ``scheduler``).
+
+    Each result is stored the moment it arrives; on Ctrl-C what has not finished is cancelled and the
+    exception re-raised, so a rerun resumes from the cache.
+    """
+    from .engine import dask_client, run_tasks
+
+    with dask_client(scheduler, workers) as client:
+        run_tasks(client, _call, [(runner, todo[k]) for k in order], lambda i, out: done(order[i], out),
+                  desc="sweep", unit="run", progress=False)  # fmt: skip
