@@ -50,7 +50,7 @@ codegen-check:
 	$(TWMR) codegen --check
 
 test-host:
-	TWMR_REQUIRE_MARKERS=arm,vm,fuzz $(VENV)/bin/pytest -m "not vcan" -q
+	TWMR_REQUIRE_MARKERS=arm,vm,fuzz,dask $(VENV)/bin/pytest -m "not vcan" -q
 
 verify:
 	$(TWMR) verify --vectors 1000000

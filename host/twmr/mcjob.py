@@ -26,6 +26,7 @@ import os
 import shlex
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -123,8 +124,13 @@ def run_job(
     out: Path | None = None,
     resume: bool = False,
     progress: bool | None = None,
+    on_batch: Callable[[int, int], None] | None = None,
 ) -> JobResult:
-    """N runs of ``spec`` in batches on Dask (LocalCluster of ``workers``, or ``scheduler``)."""
+    """N runs of ``spec`` in batches on Dask (LocalCluster of ``workers``, or ``scheduler``).
+
+    ``workers=0`` computes the batches inline in this process (no cluster).
+    ``on_batch(start, stop)`` is called after each computed batch is stored (progress hooks, tests).
+    """
     if n < 1:
         raise UsageError(f"-n must be >= 1, got {n}")
     if batch < 1:
@@ -146,8 +152,13 @@ def run_job(
         parts[i] = data
         if out is not None:
             _save_batch(_batch_path(out, *plan[i]), data)
+        if on_batch is not None:
+            on_batch(*plan[i])
 
-    if todo:
+    if todo and scheduler is None and workers == 0:  # inline, no cluster (tests, debugging)
+        for j, i in enumerate(todo):
+            store(j, batch_task(spec, *plan[i]))
+    elif todo:
         with dask_client(scheduler, workers) as client:
             used_workers = n_workers(client)
             run_tasks(
