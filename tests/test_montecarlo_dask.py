@@ -74,7 +74,7 @@ def test_killed_worker_loses_no_results_and_the_cluster_equals_the_local_cluster
             _start(
                 [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
                 tmp_path / "scheduler.log",
-            )  # fmt: skip
+            )
         )
         for name in ("w1", "w2"):
             procs.append(
@@ -93,7 +93,7 @@ def test_killed_worker_loses_no_results_and_the_cluster_equals_the_local_cluster
                         "127.0.0.1",
                     ],
                     tmp_path / f"{name}.log",
-                )  # fmt: skip
+                )
             )
         with Client(address, timeout="60s") as probe:
             probe.wait_for_workers(2, timeout=120)
