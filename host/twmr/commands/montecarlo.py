@@ -74,7 +74,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", default=None, metavar="S", help="override the scenario's duration, s")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="an existing Dask scheduler")
     p.add_argument("--workers", default="2", metavar="W", help="LocalCluster worker processes (default %(default)s)")
-    p.add_argument("--batch", default="1000", metavar="B", help="runs per Dask task (default %(default)s)")
+    p.add_argument(
+        "--batch",
+        default="auto",
+        metavar="B",
+        help="runs per Dask task (default auto: N / (4 workers), between 50 and 2500)",
+    )
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default out/montecarlo/SCENARIO)")
     p.add_argument("--json", action="store_true", help="print summary.json to stdout instead of the summary")
     p.add_argument("--resume", action="store_true", help="skip the batches already stored in --out (same job)")
@@ -91,6 +96,11 @@ def _int(option: str, text: str, lo: int) -> int:
     if v < lo:
         raise UsageError(f"{option} must be >= {lo}, got {v}")
     return v
+
+
+def auto_batch(n: int, workers: int) -> int:
+    """Runs per task: about four tasks per worker, 50..2500 runs each (numpy is efficient from ~1000)."""
+    return max(1, min(n, max(50, min(2500, -(-n // (4 * workers))))))
 
 
 def _argv(args: argparse.Namespace, duration: float | None) -> dict[str, object]:
@@ -112,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--controller: unknown {args.controller!r}; known: {', '.join(CONTROLLERS)}")
     n = _int("-n", args.runs, 1)
     seed = _int("--seed", args.seed, 0)
-    batch = _int("--batch", args.batch, 1)
     workers = _int("--workers", args.workers, 1)
+    batch = auto_batch(n, workers) if args.batch == "auto" else _int("--batch", args.batch, 1)
     duration = None
     if args.duration is not None:
         try:
