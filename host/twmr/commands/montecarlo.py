@@ -47,7 +47,7 @@ figures/histograms.png, figures/parameters_vs_failure.png.
 uncertainty file: default {DEFAULT_UNCERTAINTY_PATH.name} (design/uncertainty.toml documents the format).
 
 examples:
-  twmr montecarlo case3-matched -n 1000                       # ~10-20 s on 2 cores
+  twmr montecarlo case3-matched -n 1000                       # ~4 s of CPU per 1000 runs of 15 s
   twmr montecarlo case3-matched -n 100000 --scheduler tcp://10.0.0.5:8786 --batch 2000
   twmr montecarlo case3-matched -n 1000 --run-index 17        # re-run one sample alone
   twmr hil case3-matched --sample out/montecarlo/case3-matched/worst/run-17.toml
