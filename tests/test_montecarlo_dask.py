@@ -117,7 +117,7 @@ def test_killed_worker_loses_no_results_and_the_cluster_equals_the_local_cluster
                 killed.append(time.monotonic())
 
             out = tmp_path / "cluster"
-            res = run_job(SPEC, N_RUNS, batch=3, scheduler=address, out=out, progress=False,
+            res = run_job(SPEC, N_RUNS, batch=3, client=probe, out=out, progress=False,
                           on_batch=kill_after_first_batch)  # fmt: skip
             assert killed, "the worker was never killed"
             assert victim.returncode == -signal.SIGKILL

@@ -125,10 +125,13 @@ def run_job(
     resume: bool = False,
     progress: bool | None = None,
     on_batch: Callable[[int, int], None] | None = None,
+    client: Any | None = None,
 ) -> JobResult:
     """N runs of ``spec`` in batches on Dask (LocalCluster of ``workers``, or ``scheduler``).
 
-    ``workers=0`` computes the batches inline in this process (no cluster).
+    ``workers=0`` computes the batches inline in this process (no cluster); ``client`` runs on an already
+    connected ``distributed.Client`` (one client per process: a second one to the same scheduler from the
+    same thread can confuse the event loops).
     ``on_batch(start, stop)`` is called after each computed batch is stored (progress hooks, tests).
     """
     if n < 1:
@@ -155,23 +158,30 @@ def run_job(
         if on_batch is not None:
             on_batch(*plan[i])
 
-    if todo and scheduler is None and workers == 0:  # inline, no cluster (tests, debugging)
-        for j, i in enumerate(todo):
-            store(j, batch_task(spec, *plan[i]))
+    items = [(spec, *plan[i]) for i in todo]
+    weights = [plan[i][1] - plan[i][0] for i in todo]
+    initial = n - sum(weights)
+    if todo and client is None and scheduler is None and workers == 0:  # inline, no cluster (tests, debugging)
+        for j, args in enumerate(items):
+            store(j, batch_task(*args))
+    elif todo and client is not None:
+        used_workers = n_workers(client)
+        run_tasks(client, batch_task, items, store, desc="montecarlo", unit="run", weights=weights,
+                  progress=progress, total=n, initial=initial)  # fmt: skip
     elif todo:
-        with dask_client(scheduler, workers) as client:
-            used_workers = n_workers(client)
+        with dask_client(scheduler, workers) as c:
+            used_workers = n_workers(c)
             run_tasks(
-                client,
+                c,
                 batch_task,
-                [(spec, *plan[i]) for i in todo],
+                items,
                 store,
                 desc="montecarlo",
                 unit="run",
-                weights=[plan[i][1] - plan[i][0] for i in todo],
+                weights=weights,
                 progress=progress,
                 total=n,
-                initial=n - sum(plan[i][1] - plan[i][0] for i in todo),
+                initial=initial,
             )
     wall = time.perf_counter() - t0
     table = concat([parts[i] for i in range(len(plan))])
@@ -183,7 +193,7 @@ def run_job(
         "batches": len(plan),
         "batch": batch,
         "workers": used_workers,
-        "scheduler": scheduler or "LocalCluster",
+        "scheduler": scheduler or (str(client.scheduler.address) if client is not None else "LocalCluster"),
         "wall_s": wall,
         "runs_per_s": computed / wall if computed and wall > 0 else None,
     }
