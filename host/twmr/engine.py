@@ -70,7 +70,7 @@ def dask_client(scheduler: str | None = None, workers: int = 1, *, timeout_s: fl
         threads_per_worker=1,
         processes=True,
         dashboard_address=None,
-        silence_logs=logging.ERROR,
+        silence_logs=logging.CRITICAL,  # a worker's heartbeat racing the shutdown is not news
     )
     client = Client(cluster)
     try:
