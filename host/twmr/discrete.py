@@ -58,8 +58,8 @@ columns are cleaned of round-off to exact zeros below).
 Optional matched-disturbance estimate (``disturbance_estimate=True``): since
 ``s_k - s_{k-1} = G Gam (u_s,k-1 + d_k-1)``, the one-step-delayed estimate
 ``d^_k = (G Gam)^-1 (s_k - s_{k-1}) - u_s,k-1`` is subtracted from ``u_s``.
-It is off by default: ``twmr.discrete.compare_disturbance_estimate`` and
-docs/fixed-point.md give the numbers.
+It is off by default: docs/fixed-point.md gives the numbers (IAE with and without it
+on the sampled simulator).
 """
 
 from __future__ import annotations
@@ -363,30 +363,3 @@ class FloatDiscreteController:
         self.p = self._g_phi @ e + self._g_gam @ u_e
         self.primed = True
         return u
-
-
-def compare_disturbance_estimate(plant_name: str = "table-5.1", ts_s: float = 0.005) -> dict[str, dict[str, float]]:
-    """IAE sums per thesis scenario with and without the disturbance estimate (for the docs' choice).
-
-    Returns ``{scenario: {"off": iae_sum, "on": iae_sum}}`` on the sampled simulator with the float
-    controller and a 60 N*m torque limit; ``inf`` marks a fall.
-    """
-    from .errors import SimulationDiverged
-    from .model import plant as make_plant
-    from .sampled import FloatRawController, iae, simulate_sampled
-    from .scenarios import SCENARIOS, THESIS_SCENARIOS
-
-    p = make_plant(plant_name)
-    out: dict[str, dict[str, float]] = {}
-    for name in THESIS_SCENARIOS:
-        sc = SCENARIOS[name]
-        row: dict[str, float] = {}
-        for label, est in (("off", False), ("on", True)):
-            dd = discrete_design(p, ts_s, nominal=sc.nominal, torque_limit_nm=60.0, disturbance_estimate=est)  # type: ignore[arg-type]
-            try:
-                res = simulate_sampled(p, sc, FloatRawController(dd), ts_s)
-                row[label] = float(iae(res).sum())
-            except SimulationDiverged:
-                row[label] = math.inf
-        out[name] = row
-    return out

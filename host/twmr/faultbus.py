@@ -13,6 +13,16 @@ firmware); forged frames (``masq``, ``flood``) go on the wire from a second,
 host itself for forged firmware IDs — receives them as from a real
 masquerading or babbling node.
 
+``FaultLayer`` is the injector as a layer of the HIL loop's transport
+(``twmr.transport``): it wraps the raw SocketCAN fast path as well as any
+python-can bus, and acts in both directions. The host's frames go through a
+``FaultBus`` on their way to the wire; the firmware's TorqueCommand frames
+go through a second one on their way from the wire to the host's actuator
+(``drop[torque]``, ``burst[torque]``, ``delay[torque]``, ``corrupt[torque]``,
+``dup[torque]``, ``reorder[torque]``), so the wire, the log and the
+firmware oracle see what the firmware sent, and the host what the faults
+left of it.
+
 Time comes from ``clock`` (default ``time.monotonic``): the wall clock in
 real time, or the simulator's clock in lockstep, where ``advance(t)``
 releases every delayed frame and every flood frame due before ``t`` in time
@@ -41,8 +51,9 @@ A comma-separated list of items ``KIND[TARGETS]=ARGS@WHEN`` (see docs/faults.md)
     restart@5s[+50ms]         kill the firmware at 5 s, restart it after 50 ms (the runner does it)
 
 TARGETS is ``[name+name...]`` of imu, wheel_left, wheel_right, sensors
-(default: the three), command, clock, torque (forged TorqueCommand frames:
-``masq`` only), all (sensors, command and clock). Probabilistic items take an
+(default: the three), command, clock, torque (the firmware's TorqueCommand
+frames on their way to the host: every kind but flood; ``masq[torque]``
+forges them on the wire), all (sensors, command and clock). Probabilistic items take an
 optional window ``@T0-T1``. Times need a unit (s, ms, us).
 """
 
@@ -54,7 +65,7 @@ import math
 import random
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -63,9 +74,13 @@ import can
 
 from . import e2e
 from . import protocol as proto_mod
-from .errors import UsageError
+from .errors import HilError, UsageError
+from .transport import Frame, Transport
 
 KINDS = ("drop", "burst", "delay", "dup", "reorder", "corrupt", "masq", "flood", "restart")
+#: Kinds that act on the firmware's frames on their way to the host (``masq`` forges them on the wire instead).
+INBOUND_KINDS = ("drop", "burst", "delay", "dup", "reorder", "corrupt")
+TORQUE_KINDS = (*INBOUND_KINDS, "masq")
 #: Target names of the spec and the arbitration IDs they stand for.
 TARGETS: dict[str, tuple[int, ...]] = {
     "imu": (proto_mod.IMU_ID,),
@@ -160,8 +175,8 @@ def _targets(item: str, text: str | None, kind: str) -> tuple[int, ...]:
         if name not in TARGETS:
             raise _err(item, f"unknown target {name!r}; known: {', '.join(TARGETS)}")
         ids += [i for i in TARGETS[name] if i not in ids]
-    if kind != "masq" and proto_mod.TORQUE_COMMAND_ID in ids:
-        raise _err(item, "target 'torque' (frames the firmware sends) takes only masq: forged frames")
+    if kind not in TORQUE_KINDS and proto_mod.TORQUE_COMMAND_ID in ids:
+        raise _err(item, f"target 'torque' (frames the firmware sends) takes {', '.join(TORQUE_KINDS)}")
     return tuple(ids)
 
 
@@ -728,3 +743,168 @@ class FaultBus(can.BusABC):
 def _data_ids() -> dict[int, int]:
     codec = proto_mod.protocol()
     return {codec.messages[name].frame_id: did for name, did in codec.data_ids.items()}
+
+
+# ===================================================================== the layer ====
+class _TransportBus(can.BusABC):
+    """A ``twmr.transport.Transport`` seen as a python-can bus (what a ``FaultBus`` wraps)."""
+
+    def __init__(self, transport: Transport, stamp: Callable[[float], None]) -> None:
+        self.transport = transport
+        self._stamp = stamp
+        self.channel_info = type(transport).__name__
+        super().__init__(channel="")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._stamp(msg.timestamp)
+        self.transport.send(msg.arbitration_id, bytes(msg.data))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        f = self.transport.recv(0.0 if timeout is None else timeout)
+        if f is None:
+            return None, True
+        ext = f.arbitration_id < 0
+        return can.Message(arbitration_id=0 if ext else f.arbitration_id, data=f.data, is_extended_id=ext,
+                           timestamp=f.timestamp, is_rx=True), True  # fmt: skip
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        if filters:
+            self.transport.receive_only([int(f["can_id"]) for f in filters])
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.transport.close()
+
+
+class _Sink(can.BusABC):
+    """Where the inbound injector releases the frames the host receives (they are read from its wire)."""
+
+    def __init__(self) -> None:
+        self.channel_info = "host"
+        super().__init__(channel="")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return None, True
+
+
+def _frame(w: WireFrame) -> Frame:
+    m = w.msg
+    return Frame(m.arbitration_id, bytes(m.data), w.t_s, w.origin, w.valid, w.corrupted, m.is_extended_id,
+                 m.is_remote_frame)  # fmt: skip
+
+
+class FaultLayer(Transport):
+    """The fault injector as a layer on any transport (the raw SocketCAN path or python-can), both directions.
+
+    Parameters
+    ----------
+    inner : the transport it wraps (closed with this one); its log records the wire.
+    spec, seed : the faults and the seed of their RNGs (``FaultSpec``).
+    clock : the time source (the simulator's clock in lockstep).
+    rogue : a second transport on the same channel for forged frames (masq, flood): other nodes, the host
+        included, receive them as from another node. Default: ``inner``.
+    events_path : JSON lines of every injector action (both directions).
+
+    ``bus`` is the outbound ``FaultBus`` (stats, events, ``advance``, ``drain_wire``), ``inbound_bus`` the
+    one that acts on TorqueCommand frames on their way to the host (None when the spec has no such item).
+    """
+
+    def __init__(self, inner: Transport, spec: FaultSpec | str, *, seed: int = 0, clock: Callable[[], float],
+                 rogue: Transport | None = None, events_path: Path | None = None) -> None:  # fmt: skip
+        super().__init__(inner.log)
+        self.inner = inner
+        self.spec = spec if isinstance(spec, FaultSpec) else FaultSpec.parse(spec)
+        self.clock = clock
+        self._t_stamp = 0.0
+        self.rogue = rogue
+        inner.clock = self._stamp_now
+        if rogue is not None:
+            rogue.clock = self._stamp_now
+        self._events_file: IO[str] | None = events_path.open("w") if events_path is not None else None
+        self.bus = FaultBus(_TransportBus(inner, self._set_stamp), self.spec, seed=seed, clock=clock,
+                            rogue=_TransportBus(rogue, self._set_stamp) if rogue is not None else None)  # fmt: skip
+        tid = proto_mod.TORQUE_COMMAND_ID
+        items = tuple(i for i in self.spec.items if i.kind in INBOUND_KINDS and tid in i.targets)
+        self._rx_now = 0.0
+        self.inbound_bus = (FaultBus(_Sink(), FaultSpec(items), seed=seed, clock=lambda: self._rx_now)
+                            if items else None)  # fmt: skip
+
+    def _set_stamp(self, t_s: float) -> None:
+        self._t_stamp = t_s
+
+    def _stamp_now(self) -> float:
+        return self._t_stamp
+
+    # ------------------------------------------------------------------ Transport ----
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        now = self.clock()
+        self._t_stamp = now
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, timestamp=now))
+        except can.CanError as exc:
+            raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        self._t_stamp = self.clock()
+        msg = self.bus.recv(timeout=timeout_s)
+        if msg is None:
+            return None
+        fid = -1 if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame else msg.arbitration_id
+        return Frame(fid, bytes(msg.data), self.clock())
+
+    def receive_only(self, ids: Iterable[int]) -> None:
+        self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+
+    def drain_wire(self) -> list[Frame]:
+        self.inner.wire.clear()
+        if self.rogue is not None:
+            self.rogue.wire.clear()
+        return [_frame(w) for w in self.bus.drain_wire()]
+
+    def advance(self, t_s: float) -> None:
+        self.bus.advance(t_s)
+
+    def inbound(self, frame: Frame) -> list[Frame]:
+        ib = self.inbound_bus
+        if ib is None or frame.arbitration_id != proto_mod.TORQUE_COMMAND_ID:
+            return [frame]
+        self._rx_now = frame.timestamp
+        ib.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
+                            timestamp=frame.timestamp))  # fmt: skip
+        return [_frame(w) for w in ib.drain_wire()]
+
+    def inbound_due(self, t_s: float | None = None) -> list[Frame]:
+        """Delayed or reordered firmware frames released before ``t_s`` (the end of the period)."""
+        ib = self.inbound_bus
+        if ib is None:
+            return []
+        if t_s is not None:
+            ib.advance(t_s)
+        return [_frame(w) for w in ib.drain_wire()]
+
+    def receiver_reset(self) -> None:
+        """The firmware restarted: its counter references are gone."""
+        self.bus.receiver_reset()
+
+    def stats(self) -> dict[str, object]:
+        """The injector's counts: outbound (host frames), and ``torque`` (inbound) when it acts there."""
+        d: dict[str, object] = dict(self.bus.stats.to_dict())
+        if self.inbound_bus is not None:
+            d["torque"] = self.inbound_bus.stats.to_dict()
+        return d
+
+    def events(self) -> list[FaultEvent]:
+        return [*self.bus.events, *(self.inbound_bus.events if self.inbound_bus is not None else [])]
+
+    def close(self) -> None:
+        for b in (self.inbound_bus, self.bus):
+            if b is not None:
+                b.shutdown()
+        if self._events_file is not None:
+            for ev in sorted(self.events(), key=lambda e: e.t_s):
+                self._events_file.write(json.dumps(ev.to_dict()) + "\n")
+            self._events_file.close()
+            self._events_file = None

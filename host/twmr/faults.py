@@ -32,7 +32,7 @@ from typing import Any
 from .designfile import DesignFile, load_design
 from .errors import HilError, UsageError
 from .fixedpoint import fixed_point_design
-from .hil import DEFAULT_FIRMWARE, REPO_ROOT, firmware_for, scenario_design
+from .hil import DEFAULT_FIRMWARE, REPO_ROOT, firmware_for, run_hil, scenario_design
 from .model import plant
 from .scenarios import SCENARIOS, scenario
 
@@ -186,16 +186,14 @@ def prepare(ts_list: Sequence[float], scenarios: Sequence[str]) -> dict[tuple[fl
 def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 5.0, seed: int = 1,
              duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None) -> Cell:  # fmt: skip
     """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware."""
-    from .faultrun import run_faulted
-
     cell = Cell(kind, rate, spec, scen_name, ts_ms, seed)
     scen = scenario(scen_name)
     df, fx, exe = _cell_setup(ts_ms, scen_name)
     stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
     t0 = time.monotonic()
     try:
-        res = run_faulted(
-            scen, fx=fx, pl=plant(df.plant), spec=spec, seed=seed, channel=channel, firmware=exe,  # type: ignore[arg-type]
+        res = run_hil(
+            scen.name, design=df, plant_preset=df.plant, faults=spec, seed=seed, channel=channel, firmware=exe,
             duration_s=duration_s, timeout_s=2.0,
             log_path=log_dir / f"{stem}.log" if log_dir is not None else None,
             events_path=log_dir / f"{stem}.faults.jsonl" if log_dir is not None else None,

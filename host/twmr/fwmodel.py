@@ -45,7 +45,10 @@ _INT16_MIN = -0x8000
 _INT32_MIN = -0x80000000
 _S_WIRE_FRAC = 16
 _S_WIRE_MAX = 0x7FFFFF
-Frame = tuple[int, bytes]
+#: A frame the model sends: (arbitration ID, payload).
+Sent = tuple[int, bytes]
+_TX_INDEX = {proto_mod.TORQUE_COMMAND_ID: 0, proto_mod.FW_STATUS_ID: 1, proto_mod.FW_TELEMETRY_ID: 2,
+             proto_mod.FW_REJECTS_ID: 3}  # fmt: skip
 
 
 @dataclass
@@ -133,6 +136,7 @@ class FirmwareModel:
         self.clock_frames = 0
         self.last = Verdict("none")
         self.last_torque_raw = (0, 0)
+        self.last_torque: tuple[int, int, int, int] | None = None  # sensor counter, left, right, step
 
     # ------------------------------------------------------------------- proto.c ----
     def _reject(self, why: int) -> Verdict:
@@ -149,12 +153,12 @@ class FirmwareModel:
         counter = data[1] & 0xF
         if counter == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(self._seeds[frame_id], data[1:]):
             return self._reject(BAD_CRC)
-        if self.seen[rx]:
-            if counter == self.last_counter[rx]:
-                return self._reject(REPEATED)
-            if counter != (self.last_counter[rx] + 1) % e2e.COUNTER_MODULUS:
-                self.last_counter[rx] = counter
-                return self._reject(SKIPPED)
+        status = e2e.check_counter(self.last_counter[rx] if self.seen[rx] else None, counter)
+        if status is e2e.CounterStatus.REPEATED:
+            return self._reject(REPEATED)
+        if status is e2e.CounterStatus.SKIPPED:
+            self.last_counter[rx] = counter
+            return self._reject(SKIPPED)
         self.seen[rx] = True
         self.last_counter[rx] = counter
         if rx == 0:
@@ -240,14 +244,15 @@ class FirmwareModel:
         v = (s_raw + (1 << (n - 1))) >> n if n > 0 else s_raw << -n
         return max(-_S_WIRE_MAX, min(_S_WIRE_MAX, v))
 
-    def _flush(self, tx: _Tx) -> list[Frame]:
-        out: list[Frame] = []
+    def _flush(self, tx: _Tx) -> list[Sent]:
+        out: list[Sent] = []
         c = self.tx_counter
         if tx.torque is not None:
             sc, tl, tr, step = tx.torque
-            out.append((proto_mod.TORQUE_COMMAND_ID, self.codec.encode_torque(c[0], sc, tl, tr, step)))
+            out.append((proto_mod.TORQUE_COMMAND_ID, self.torque_frame(c[0], sc, tl, tr, step)))
             c[0] = (c[0] + 1) % e2e.COUNTER_MODULUS
             self.last_torque_raw = (tl, tr)
+            self.last_torque = tx.torque
         if tx.status:
             data = self.codec.encode_status(c[1], int(self.mode), int(self.fault), self.steps_done,
                                             self.saturation_count, self.incomplete_sets)  # fmt: skip
@@ -263,6 +268,22 @@ class FirmwareModel:
             c[3] = (c[3] + 1) % e2e.COUNTER_MODULUS
             self.rejects_reported = sum(self.rejects)
         return out
+
+    def torque_frame(self, counter: int, sensor_counter: int, torque_left_raw: int, torque_right_raw: int,
+                     step: int) -> bytes:  # fmt: skip
+        """The TorqueCommand payload of ``fw_send_torque`` (the one place a torque frame is predicted)."""
+        return self.codec.encode_torque(counter, sensor_counter, torque_left_raw, torque_right_raw, step)
+
+    def adopt_counter(self, frame_id: int, counter: int) -> None:
+        """Take ``counter`` as the last one the firmware sent for ``frame_id`` (a firmware the host did not boot)."""
+        self.tx_counter[_TX_INDEX[frame_id]] = (counter + 1) % e2e.COUNTER_MODULUS
+
+    def repredict_torque(self, counter: int) -> bytes:
+        """The last predicted TorqueCommand again, with the alive counter ``counter`` (see ``adopt_counter``)."""
+        if self.last_torque is None:
+            raise ValueError("no TorqueCommand predicted yet")
+        self.tx_counter[0] = (counter + 1) % e2e.COUNTER_MODULUS
+        return self.torque_frame(counter, *self.last_torque)
 
     def _control_step(self, set_counter: int, tx: _Tx) -> None:
         step = self.steps_done & 0xFFFF
@@ -285,7 +306,7 @@ class FirmwareModel:
         tx.telemetry = (set_counter, s1, s2)
         tx.status = True
 
-    def on_frame(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> list[Frame]:
+    def on_frame(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> list[Sent]:
         """``fw_on_frame``: the frames the firmware sends in answer to this one (often none)."""
         tx = _Tx()
         v = self.last = self.check(frame_id, data, extended=extended, remote=remote)
@@ -311,13 +332,13 @@ class FirmwareModel:
                 self._tick_into(tx)
         return self._flush(tx)
 
-    def on_tick(self) -> list[Frame]:
+    def on_tick(self) -> list[Sent]:
         """``fw_on_tick``: one period of the port's own clock."""
         tx = _Tx()
         self._tick_into(tx)
         return self._flush(tx)
 
-    def on_clock_lost(self) -> list[Frame]:
+    def on_clock_lost(self) -> list[Sent]:
         """``fw_on_clock_lost``: the port's SimClock timeout."""
         tx = _Tx()
         if self.mode == proto_mod.Mode.RUN and self._fault(proto_mod.Fault.CLOCK_LOST):
@@ -325,7 +346,7 @@ class FirmwareModel:
             tx.status = True
         return self._flush(tx)
 
-    def on_tx_failed(self) -> list[Frame]:
+    def on_tx_failed(self) -> list[Sent]:
         """``fw_on_tx_failed``: the port could not queue a frame (latches from any mode)."""
         tx = _Tx()
         if self._fault(proto_mod.Fault.TX_FAILED):

@@ -224,6 +224,7 @@ class SampledLoop:
         self.ts_s = float(ts_s)
         self.sensors = SensorModel(plant.params.r_m, plant.params.d_m)
         self._stepper = _PlantStepper(plant, scen.disturbances, self.ts_s, n_sub)
+        self._parts: dict[int, _PlantStepper] = {}  # steppers of partial samples (apply_segments)
         x0 = scen.x0_array
         self.x: State = (float(x0[0]), float(x0[1]), float(x0[2]), float(x0[3]), float(x0[4]), float(x0[5]))
         self.k = 0
@@ -241,6 +242,33 @@ class SampledLoop:
     def apply(self, torque_left_nm: float, torque_right_nm: float) -> None:
         """Hold the torques over one sample; raise SimulationDiverged if the robot falls."""
         self.x = self._stepper.advance(self.t, self.x, torque_left_nm, torque_right_nm)
+        self._step_done()
+
+    def apply_segments(self, segments: Sequence[tuple[float, float, float]]) -> None:
+        """Advance one sample with a torque that changes within it.
+
+        ``segments`` are (start offset s, torque left, right), the first at 0, offsets rising, each
+        torque held until the next offset (the last until Ts). One segment is ``apply``.
+        """
+        if len(segments) == 1:
+            self.apply(segments[0][1], segments[0][2])
+            return
+        t0, x = self.t, self.x
+        for i, (off, ul, ur) in enumerate(segments):
+            end = segments[i + 1][0] if i + 1 < len(segments) else self.ts_s
+            if end - off > 1e-12:
+                x = self._part_stepper(end - off).advance(t0 + off, x, ul, ur)
+        self.x = x
+        self._step_done()
+
+    def _part_stepper(self, length_s: float) -> _PlantStepper:
+        key = round(length_s * 1e9)
+        st = self._parts.get(key)
+        if st is None:
+            st = self._parts[key] = _PlantStepper(self.plant, self.scen.disturbances, length_s, substeps_for(length_s))
+        return st
+
+    def _step_done(self) -> None:
         self.k += 1
         if not abs(self.x[0]) < FALL_TILT_RAD:
             raise SimulationDiverged(

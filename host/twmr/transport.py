@@ -1,18 +1,22 @@
 """How the HIL runner puts frames on a CAN bus: any python-can bus, or a lean raw-SocketCAN fast path.
 
-Both transports do the same four things (send, receive with a timeout,
-choose which IDs to receive, close) on ``Frame`` tuples, and both record
-every frame they move into a ``FrameLog`` that is written with python-can's
-writers when the run ends (candump ``.log``, ``.asc``, ``.blf``): writing
-inside the loop would slow the lockstep, and a run that fails still writes
-everything it saw.
+Both transports do the same things (send, receive with a timeout, choose
+which IDs to receive, close, and hand the loop the frames that went on the
+wire since it last asked: ``drain_wire``) on ``Frame`` tuples, and both
+record every frame they move into a ``FrameLog`` that is written with
+python-can's writers when the run ends (candump ``.log``, ``.asc``,
+``.blf``): writing inside the loop would slow the lockstep. Timestamps come
+from ``Transport.clock`` (the wall clock by default; the lockstep loop sets
+the simulator's clock, so a log carries simulated time).
+
+The fault injector (``twmr.faultbus.FaultLayer``) is one more ``Transport``
+that wraps either of these.
 
 Why a fast path: inside the emulated guest kernel python-can spends about
 0.5 ms per frame building ``can.Message`` objects and parsing them, 20-30x a
 raw socket (hil/vm/README.md), and a step moves four frames. The raw path
 talks to the same kernel socket API python-can's ``socketcan`` interface
-uses, so what reaches the bus is identical; every other interface, and the
-fault-injecting bus, goes through python-can.
+uses, so what reaches the bus is identical; every other interface goes through python-can.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import select
 import socket
 import struct
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -31,11 +35,22 @@ from .errors import HilError
 
 
 class Frame(NamedTuple):
-    """One classic CAN data frame as the runner sees it."""
+    """One CAN frame as the loop sees it (the project's one frame type).
+
+    ``arbitration_id`` is -1 for an extended, remote or error frame received
+    (not one of ours). The provenance fields are the fault injector's: a frame
+    it forged (``origin`` ``masq:<mode>``/``flood``), copied (``copy``) or
+    corrupted, and whether it passes the E2E check of its ID (``valid``).
+    """
 
     arbitration_id: int
     data: bytes
     timestamp: float
+    origin: str = "own"
+    valid: bool = True
+    corrupted: bool = False
+    extended: bool = False
+    remote: bool = False
 
 
 class FrameLog:
@@ -50,7 +65,10 @@ class FrameLog:
 
     def write(self, path: Path) -> None:
         """Write the records with python-can's writer for ``path``'s suffix."""
-        writer = can.Logger(str(path))
+        try:
+            writer = can.Logger(str(path))
+        except (ValueError, OSError) as exc:
+            raise HilError(f"cannot write the frame log {path}: {exc}") from exc
         try:
             for ts, fid, data, is_rx in self.records:
                 msg = can.Message(
@@ -62,13 +80,36 @@ class FrameLog:
 
 
 class Transport:
-    """Base: the four operations; subclasses implement them for one kind of bus."""
+    """Base: the operations of the loop; subclasses implement them for one kind of bus.
+
+    ``clock`` timestamps the log and the wire record (default: the wall clock).
+    ``drain_wire`` returns the frames put on the wire since the last call: for a
+    plain bus, what was sent; the fault layer adds what it delayed, forged, copied.
+    """
 
     def __init__(self, log: FrameLog) -> None:
         self.log = log
+        self.clock: Callable[[], float] = time.time
+        self.wire: list[Frame] = []
 
     def send(self, arbitration_id: int, data: bytes) -> None:
         raise NotImplementedError
+
+    def drain_wire(self) -> list[Frame]:
+        """The frames that went on the wire since the last call, in wire order."""
+        out, self.wire = self.wire, []
+        return out
+
+    def advance(self, t_s: float) -> None:
+        """Simulated time moves on to ``t_s`` (a plain bus has nothing queued; the fault layer releases)."""
+
+    def inbound(self, frame: Frame) -> list[Frame]:
+        """What the host receives of a frame the firmware put on the wire (a plain bus: the frame itself)."""
+        return [frame]
+
+    def inbound_due(self, t_s: float | None = None) -> list[Frame]:
+        """Firmware frames the fault layer held back (delayed) and released before ``t_s``; a plain bus: none."""
+        return []
 
     def recv(self, timeout_s: float) -> Frame | None:
         """The next frame that passes the receive filter within ``timeout_s``, or None."""
@@ -102,17 +143,20 @@ class PythonCanTransport(Transport):
             self.bus.send(msg)
         except can.CanError as exc:
             raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
-        self.log.add(time.time(), arbitration_id, data, False)
+        now = self.clock()
+        self.log.add(now, arbitration_id, data, False)
+        self.wire.append(Frame(arbitration_id, data, now))
 
     def recv(self, timeout_s: float) -> Frame | None:
         msg = self.bus.recv(timeout=timeout_s)
         if msg is None:
             return None
         data = bytes(msg.data)
-        self.log.add(msg.timestamp, msg.arbitration_id, data, True)
+        now = self.clock()
+        self.log.add(now, msg.arbitration_id, data, True)
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-            return Frame(-1, data, msg.timestamp)  # not ours; the caller skips it
-        return Frame(msg.arbitration_id, data, msg.timestamp)
+            return Frame(-1, data, now)  # not ours; the caller skips it
+        return Frame(msg.arbitration_id, data, now)
 
     def receive_only(self, ids: Iterable[int]) -> None:
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
@@ -145,7 +189,9 @@ class RawSocketcanTransport(Transport):
             self.sock.send(_CAN_FRAME.pack(arbitration_id, len(data), data))
         except OSError as exc:
             raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
-        self.log.add(time.time(), arbitration_id, data, False)
+        now = self.clock()
+        self.log.add(now, arbitration_id, data, False)
+        self.wire.append(Frame(arbitration_id, data, now))
 
     def recv(self, timeout_s: float) -> Frame | None:
         try:
@@ -156,7 +202,7 @@ class RawSocketcanTransport(Transport):
                 return None
             raw = self.sock.recv(16)
         can_id, dlc, payload = _CAN_FRAME.unpack(raw)
-        now = time.time()
+        now = self.clock()
         data = payload[:dlc]
         self.log.add(now, can_id & 0x1FFFFFFF, data, True)
         if can_id & (_CAN_EFF_FLAG | _CAN_RTR_FLAG | _CAN_ERR_FLAG):
