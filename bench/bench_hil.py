@@ -82,18 +82,25 @@ def bare_loop(channel: str, steps: int) -> float:
     return steps / dt
 
 
-def measure(scenario: str, duration_s: float, channel: str, fast: bool) -> dict[str, object]:
+#: The faulted run of the benchmark: frames the firmware must reject, none it needs lost (the run stays in RUN).
+BENCH_FAULTS = "dup=0.01,corrupt=0.005"
+
+
+def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: str | None = None) -> dict[str, object]:
     from twmr.designfile import load_design
     from twmr.hil import firmware_for, run_hil, scenario_design
     from twmr.scenarios import scenario as get
 
     firmware_for(scenario_design(load_design(), get(scenario)))
-    res = run_hil(scenario, channel=channel, duration_s=duration_s, fast=fast)
+    res = run_hil(scenario, channel=channel, duration_s=duration_s, fast=fast, faults=faults, seed=1,
+                  on_fault="continue")  # fmt: skip
     d = res.to_dict()
     base = bare_loop(channel, 1000)
     return {
         "where": "guest kernel (QEMU TCG)" if vm.in_guest() else "native",
+        "load": os.getloadavg()[0],
         "transport": "raw socketcan" if fast else "python-can",
+        "faults": faults or "-",
         "scenario": scenario,
         "steps": d["steps"],
         "steps_per_s": d["steps_per_s"],
@@ -114,7 +121,8 @@ def main() -> int:
     ap.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if vm.host_has_can() and vm.vcan_up(args.channel):
-        results = [measure(args.scenario, args.duration, args.channel, fast) for fast in (True, False)]
+        results = [measure(args.scenario, args.duration, args.channel, fast, faults)
+                   for fast, faults in ((True, None), (True, BENCH_FAULTS), (False, None))]  # fmt: skip
     else:
         results = []
         print("bench_hil: this kernel has no usable vcan0: natively not measurable here; running in the guest",
@@ -131,15 +139,18 @@ def main() -> int:
         args.result_file.write_text(json.dumps(results))
         return 0
     if args.markdown:
-        print("| where | transport | scenario | steps | steps/s | x real time | bare loop steps/s | HIL / bare | "
-              "sensors us | codec us | twin us | bus us | plant us | mismatches |")  # fmt: skip
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("| where | load | transport | faults | scenario | steps | steps/s | x real time | bare loop steps/s | "
+              "HIL / bare | sensors us | oracle us | bus us | plant us | mismatches |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for m in results:
             s = m["per_step_us"]
-            print(f"| {m['where']} | {m['transport']} | {m['scenario']} | {m['steps']} | {m['steps_per_s']:.0f} | "
-                  f"{m['realtime_factor']:.2f} | {m['bare_loop_steps_per_s']:.0f} | {m['ratio_to_bare_loop']:.2f} | "
-                  f"{s['sensors']:.0f} | {s['codec']:.0f} | {s['twin']:.0f} | {s['bus']:.0f} | {s['plant']:.0f} | "
+            print(f"| {m['where']} | {m['load']:.1f} | {m['transport']} | {m['faults']} | {m['scenario']} | "
+                  f"{m['steps']} | {m['steps_per_s']:.0f} | {m['realtime_factor']:.2f} | "
+                  f"{m['bare_loop_steps_per_s']:.0f} | {m['ratio_to_bare_loop']:.2f} | "
+                  f"{s['sensors']:.0f} | {s['oracle']:.0f} | {s['bus']:.0f} | {s['plant']:.0f} | "
                   f"{m['mismatches']} |")  # fmt: skip
+        clean, faulted = results[0]["steps_per_s"], results[1]["steps_per_s"]
+        print(f"\nfaulted / clean (raw socketcan, same run): {faulted / clean:.2f}")  # type: ignore[operator]
     else:
         print(json.dumps(results, indent=2))
     os.sys.stdout.flush()

@@ -121,7 +121,7 @@ def test_targets_windows_and_options_parse():
         ("corrupt=0.1:lots", "corrupt option"),
         ("masq=0.1:sneaky", "masq mode"),
         ("drop[wheels]=0.1", "unknown target 'wheels'"),
-        ("drop[torque]=0.1", "takes only masq"),
+        ("flood[torque]=500/s@1s-2s", "target 'torque' (frames the firmware sends) takes drop"),
         ("restart", "restart needs a time"),
         ("restart=1@2s", "restart takes only a time"),
         ("drop=0.1@3s", "window"),

@@ -385,7 +385,9 @@ class HilLoop:
                 if rep is not None:
                     rep.filtered += 1
                 continue
+            c0 = time.perf_counter()
             outs = self.model.on_frame(fid, w.data, extended=w.extended, remote=w.remote)
+            self.timing[1] += time.perf_counter() - c0
             if rep is not None and (w.origin != "own" or (w.corrupted and not w.valid)) and fid not in rx:
                 # Built to be rejected: forged, a copy, or corrupted into an invalid frame (a corruption that
                 # leaves a valid frame, a CRC8 collision or a recomputed CRC, is invisible to E2E by design).
@@ -673,6 +675,7 @@ class HilLoop:
                     self.send(fid, data)
                 self.bus.advance(t + ts)
                 c2 = perf()
+                oracle0 = split[1]
                 if self.strict:
                     self.exchange(k)
                     for g in self.bus.inbound_due(t + ts):
@@ -684,7 +687,7 @@ class HilLoop:
                 else:
                     self.latency.append(time.monotonic() - t_sent)
                 c3 = perf()
-                split[2] += c3 - c2
+                split[2] += c3 - c2 - (split[1] - oracle0)
                 self.us[k] = self.actuator.last  # the torque of the period's last arrival (held, or new)
                 segs = self.actuator.segments(t)
                 on = self.model.mode == proto_mod.Mode.RUN

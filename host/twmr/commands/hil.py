@@ -67,9 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below and docs/faults.md)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fault injector's RNGs (default 0)")
     p.add_argument("--fault-events", type=Path, metavar="FILE", help="JSON lines of every action of the injector")
-    p.add_argument("--on-fault", choices=("stop", "clear", "continue"), default="stop",
-                   help="when the firmware latches FAULT: end the run (default), clear it and enable "
-                   "again, or let the robot fall")  # fmt: skip
+    p.add_argument("--on-fault", choices=("stop", "clear", "continue"), default=None,
+                   help="when the firmware latches FAULT: end the run (default with --faults), clear it and "
+                   "enable again, or run on (default without --faults)")  # fmt: skip
     p.add_argument(
         "--build-only", action="store_true",
         help="build the firmware the scenario runs (case 4: its pole-placement variant), print its path",
@@ -118,6 +118,11 @@ def _fault_lines(f: dict) -> list[str]:
         + ("" if fw == f.get("expected_rejects") or not fw else f" (model: {f.get('expected_rejects')})"),
         "  host rejects: " + (", ".join(f"{k} {v}" for k, v in f["host_rejects"].items() if v) or "none"),
     ]
+    tq = inj.get("torque")
+    if isinstance(tq, dict) or f.get("actuator_timeouts"):
+        done_tq = ", ".join(f"{k} {tq[k]}" for k in kinds if isinstance(tq, dict) and tq.get(k))
+        lines.append(f"  torque frames on their way to the host: {done_tq or 'no faults'}; lost {f['torque_lost']}, "
+                     f"actuator timeouts {f['actuator_timeouts']}")  # fmt: skip
     if f.get("fault_code"):
         ttf = f.get("time_to_fault_s")
         after = f" ({ttf * 1e3:.1f} ms after the first fault)" if ttf is not None else ""
@@ -143,10 +148,12 @@ def _table(report: dict) -> str:
     lines = [
         f"HIL {report['scenario']} on {report['plant']} ({report['mode']}, {report['interface']}:{report['channel']}, "
         f"Ts = {report['ts_s'] * 1e3:g} ms)",
-        f"  steps {report['steps']}, twin mismatches {report['mismatches']}, "
+        f"  steps {report['steps']}, frames differing from the firmware model {report['mismatches']}, "
         f"{report['steps_per_s']:.0f} steps/s ({report['realtime_factor']:.2f}x real time), "
         f"frames sent {report['frames_sent']} / received {report['frames_received']}",
     ]
+    if report.get("fell_t_s") is not None:
+        lines.append(f"  the robot fell (|tilt| > pi/2) at t = {report['fell_t_s']:.3f} s")
     lat = report["latency"]
     if lat["median_ms"] is not None:
         lines.append(
@@ -269,5 +276,7 @@ def _rebuild_argv(args: argparse.Namespace) -> list[str]:
     if args.json:
         argv.append("--json")
     if args.faults is not None:
-        argv += ["--faults", args.faults, "--seed", str(args.seed), "--on-fault", args.on_fault]
+        argv += ["--faults", args.faults, "--seed", str(args.seed)]
+    if args.on_fault is not None:
+        argv += ["--on-fault", args.on_fault]
     return argv

@@ -1,4 +1,4 @@
-"""``twmr replay LOG``: re-run the twin over a recorded CAN log and report torque-frame mismatches."""
+"""``twmr replay LOG``: check a recorded CAN log with the firmware oracle and report every differing frame."""
 
 from __future__ import annotations
 
@@ -7,34 +7,34 @@ import json
 from pathlib import Path
 
 from ..designfile import load_design
-from ..hil import scenario_design
 from ..replay import replay
-from ..scenarios import SCENARIOS, scenario
+from ..scenarios import SCENARIOS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "replay",
-        help="check a recorded CAN log against the twin",
+        help="check a recorded CAN log against the firmware model",
         description=(
-            "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) through the "
-            "bit-exact Python twin: every TorqueCommand must equal the bytes the twin computes from the "
-            "sensor frames before it. Exit status 1 when any frame differs."
+            "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) through the firmware "
+            "model (twmr.fwmodel, the bit-exact twin inside): every frame the firmware sent must equal the "
+            "model's prediction from the frames before it. The sidecar LOG.json written next to the log says "
+            "which scenario, design and faults made it.\n\n"
+            "Exit status: 0 all frames match, 1 some differ, 2 the log cannot be checked (empty, a line that "
+            "does not parse, a content that is not its suffix's format, another design or scenario)."
         ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("log", type=Path, metavar="LOG", help="the frame log")
     p.add_argument("--design", type=Path, help="design TOML of the firmware (default design/default.toml)")
     p.add_argument("--scenario", choices=list(SCENARIOS), metavar="SCENARIO",
-                   help="the scenario the log ran: selects its design variant (case 4: pole placement)")  # fmt: skip
+                   help="the scenario the log ran (default: the sidecar's): selects its design variant")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    df = load_design(args.design)
-    if args.scenario is not None:
-        df = scenario_design(df, scenario(args.scenario))
-    res = replay(args.log, design=df)
+    res = replay(args.log, design=load_design(args.design), scenario_name=args.scenario)
     if args.json:
         print(json.dumps(res.to_dict(), indent=2))
     else:
@@ -42,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
             f"{args.log}: {res.frames} frames, {res.steps} sensor sets, {res.compared} torque frames compared, "
             f"{res.mismatches} mismatches, {res.invalid_frames} invalid frames, {res.unanswered_sets} unanswered sets"
         )
+        for inv in res.invalid:
+            print(f"  {args.log}:{inv['line']}: t = {inv['t']:.6f} s: invalid {inv['id']} {inv['data']}: {inv['why']}")
         for ex in res.examples:
-            print(f"  step {ex['step']}: expected {ex['expected']}, got {ex['received']}")
+            print(f"  {args.log}:{ex['line']}: t = {ex['t']:.6f} s: step {ex['step']} {ex['id']}: "
+                  f"expected {ex['expected'] or '-'}, got {ex['received']} ({ex['why']})")  # fmt: skip
     return 1 if res.mismatches else 0
