@@ -4,9 +4,6 @@
 #include "twmr.h"
 #include "twmr_e2e.h"
 
-#define FW_S_MAX (8388607) /* FwTelemetry.S1/S2 are 24-bit: saturate to +-(2^23 - 1) */
-#define FW_S_WIRE_FRAC (16)  /* FwTelemetry.S1/S2 LSB: 2^-16 N*m*s, whatever the design's format */
-
 /* The rounding shift below relies on >> of a negative int64_t being
  * arithmetic, as oismc.c does (implementation-defined in C11, GCC defines it). */
 _Static_assert(((int64_t)-3 >> 1) == -2, "arithmetic right shift of negative int64_t required");

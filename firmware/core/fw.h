@@ -43,6 +43,10 @@
 #define FW_HEARTBEAT_TICKS (20u)
 /* TorqueCommand/FwTelemetry.SensorCounter of a frame that answers no sensor set. */
 #define FW_UNSOLICITED (0x0Fu)
+/* FwTelemetry.S1/S2 are 24-bit: saturate to +-(2^23 - 1). */
+#define FW_S_MAX (8388607)
+/* FwTelemetry.S1/S2 LSB: 2^-16 N*m*s, whatever the design's format. */
+#define FW_S_WIRE_FRAC (16)
 
 typedef struct {
     can_frame_t frame[FW_MAX_OUT_FRAMES];

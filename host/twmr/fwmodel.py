@@ -20,20 +20,21 @@ from dataclasses import dataclass
 from . import e2e
 from . import protocol as proto_mod
 from .fixedpoint import FixedPointDesign, OismcConfig
+from .fwconst import (
+    CLOCK_MAX_ADVANCE,
+    HEARTBEAT_TICKS,
+    REJECT_CLASSES,
+    S_WIRE_FRAC,
+    S_WIRE_MAX,
+    SET_COMPLETE_MASK,
+    TILT_LIMIT_RAW,
+    UNSOLICITED,
+    WATCHDOG_PERIODS,
+)
 from .sensors import RawInput
 from .twin import TwinController
 
-#: Rejection classes in the order of ``proto_reject_t`` and of the FwRejects frame.
-REJECT_CLASSES = ("wrong_id", "wrong_dlc", "bad_crc", "repeated_counter", "skipped_counter", "out_of_range")
-WRONG_ID, WRONG_DLC, BAD_CRC, REPEATED, SKIPPED, OUT_OF_RANGE = range(6)
-#: ``MODE_WATCHDOG_PERIODS`` and ``MODE_TILT_LIMIT_RAW`` of firmware/core/mode.h.
-WATCHDOG_PERIODS = 4
-TILT_LIMIT_RAW = 12868
-#: ``FW_HEARTBEAT_TICKS`` of fw.h and ``PROTO_CLOCK_MAX_ADVANCE`` of proto.h.
-HEARTBEAT_TICKS = 20
-CLOCK_MAX_ADVANCE = 1000
-UNSOLICITED = proto_mod.UNSOLICITED
-
+WRONG_ID, WRONG_DLC, BAD_CRC, REPEATED, SKIPPED, OUT_OF_RANGE = range(len(REJECT_CLASSES))
 _RX = {
     proto_mod.HOST_COMMAND_ID: 0,
     proto_mod.IMU_ID: 1,
@@ -43,8 +44,6 @@ _RX = {
 }
 _INT16_MIN = -0x8000
 _INT32_MIN = -0x80000000
-_S_WIRE_FRAC = 16
-_S_WIRE_MAX = 0x7FFFFF
 #: A frame the model sends: (arbitration ID, payload).
 Sent = tuple[int, bytes]
 _TX_INDEX = {proto_mod.TORQUE_COMMAND_ID: 0, proto_mod.FW_STATUS_ID: 1, proto_mod.FW_TELEMETRY_ID: 2,
@@ -200,7 +199,7 @@ class FirmwareModel:
             self.pending[slot] = v
         self.pending_counter = counter
         self.pending_mask |= bit
-        if self.pending_mask != 0x07:
+        if self.pending_mask != SET_COMPLETE_MASK:
             return Verdict("sensor")
         self.pending_mask = 0
         return Verdict("step")
@@ -240,9 +239,9 @@ class FirmwareModel:
             tx.rejects = True
 
     def _s_to_wire(self, s_raw: int) -> int:
-        n = self.s_frac - _S_WIRE_FRAC
+        n = self.s_frac - S_WIRE_FRAC
         v = (s_raw + (1 << (n - 1))) >> n if n > 0 else s_raw << -n
-        return max(-_S_WIRE_MAX, min(_S_WIRE_MAX, v))
+        return max(-S_WIRE_MAX, min(S_WIRE_MAX, v))
 
     def _flush(self, tx: _Tx) -> list[Sent]:
         out: list[Sent] = []

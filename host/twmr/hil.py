@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -74,7 +75,7 @@ from .hostside import Actuator, FaultReport, HostReceiver
 from .model import FloatArray, Plant, plant
 from .sampled import SampledLoop
 from .scenarios import Scenario, scenario
-from .sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, TORQUE_LSB_NM
+from .sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M
 from .simulate import SimResult
 from .transport import Frame, FrameLog, Transport, open_transport
 
