@@ -71,6 +71,12 @@
  *   P1   (G Gam)[1][1] * u_e[1]          171824685  = 0.0050007565
  */
 #include "oismc.h"
+#include "oismc_config.h"
+
+/* The header promises this table's design (oismc.h): any other one refuses to compile. */
+#if !defined(OISMC_DESIGN_TAG) || OISMC_DESIGN_TAG != 0xF6FF5BC0u
+#error "oismc_config.h is of another design than this oismc_config.c (tag 0xF6FF5BC0): regenerate both with twmr codegen"
+#endif
 
 const oismc_config OISMC_CONFIG = {
     .design_tag = 0xF6FF5BC0u,

@@ -152,6 +152,13 @@ def _source(fx: FixedPointDesign) -> str:
             *_gain_table(fx),
             " */",
             '#include "oismc.h"',
+            '#include "oismc_config.h"',
+            "",
+            "/* The header promises this table's design (oismc.h): any other one refuses to compile. */",
+            f"#if !defined(OISMC_DESIGN_TAG) || OISMC_DESIGN_TAG != 0x{cfg.design_tag:08X}u",
+            f'#error "oismc_config.h is of another design than this oismc_config.c (tag 0x{cfg.design_tag:08X}): '
+            'regenerate both with twmr codegen"',
+            "#endif",
             "",
             "const oismc_config OISMC_CONFIG = {",
             *body,
