@@ -12,7 +12,7 @@ SCENARIO ?= case3-matched
 OUT ?= out
 GUEST_OUT := build/guest
 
-.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare fuzz faults codegen-check
+.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare fuzz faults codegen-check format-check
 
 ## setup: system packages (QEMU + guest kernel for vcan, ARM toolchain) and the Python venv
 setup: setup-python setup-system
@@ -42,9 +42,15 @@ hil: setup firmware
 ## test: every suite; CI runs exactly this
 test: setup firmware lint codegen-check test-host verify pil compare fuzz faults test-guest
 
-lint:
+lint: format-check
 	$(VENV)/bin/ruff check host tests bench
 	$(VENV)/bin/mypy
+
+## format-check: the firmware's one C style (.clang-format); firmware/core/proto.[ch] join after the E2E rework
+C_FORMATTED := firmware/core/fw.c firmware/core/fw.h firmware/core/mode.c firmware/core/mode.h \
+	firmware/core/oismc.c firmware/core/oismc.h firmware/ports/linux/main.c
+format-check:
+	clang-format-14 --dry-run --Werror $(C_FORMATTED)
 
 codegen-check:
 	$(TWMR) codegen --check

@@ -17,13 +17,15 @@ GEN   := $(REPO)/firmware/generated
 CFG   ?= $(GEN)
 PORT  := $(REPO)/firmware/ports/linux
 
-CC ?= gcc
-WARN  := -std=c11 -Wall -Wextra -Wconversion -Werror -pedantic
-OPT   ?= -O2 -g
-SAN   := -O1 -g -fno-omit-frame-pointer -fsanitize=undefined,address -fno-sanitize-recover=undefined
+# The one list of sources and flags (also read by twmr.fwbuild and hil/fuzz.sh).
+include $(REPO)/firmware/sources.mk
 
-SRCS := $(CORE)/proto.c $(CORE)/mode.c $(CORE)/fw.c $(CORE)/oismc.c $(GEN)/twmr.c $(CFG)/oismc_config.c \
-        $(PORT)/main.c
+CC ?= gcc
+WARN  := $(TWMR_WARN)
+OPT   ?= -O2 -g
+SAN   := -O1 -g $(TWMR_SAN)
+
+SRCS := $(addprefix $(REPO)/,$(TWMR_CORE_SRCS) $(TWMR_GEN_SRCS)) $(CFG)/$(TWMR_CFG_SRC) $(PORT)/main.c
 INCS := -I$(CORE) -I$(CFG) -I$(GEN)
 
 BIN      := $(BUILD)/twmr-fw-linux

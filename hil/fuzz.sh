@@ -54,10 +54,14 @@ rm -f "$out/.probe"
 
 core="$repo/firmware/core"
 gen="$repo/firmware/generated"
-srcs=("$core/proto.c" "$core/mode.c" "$core/fw.c" "$core/oismc.c" "$gen/twmr.c" "$gen/oismc_config.c")
+# The one list of sources and flags (firmware/sources.mk, as the Makefiles and twmr.fwbuild use it).
+mkvar() { make -s -C "$repo" -f firmware/sources.mk "print-$1"; }
+srcs=()
+for f in $(mkvar TWMR_CORE_SRCS) $(mkvar TWMR_GEN_SRCS); do srcs+=("$repo/$f"); done
+srcs+=("$gen/$(mkvar TWMR_CFG_SRC)")
 # shellcheck disable=SC2054 # the commas belong to -fsanitize=
 san=(-g -O1 -fno-omit-frame-pointer -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all)
-warn=(-std=c11 -Wall -Wextra -Wconversion -Werror -pedantic)
+read -r -a warn <<<"$(mkvar TWMR_WARN)"
 python="${PYTHON:-$repo/.venv/bin/python}"
 cantools_cli="$(dirname -- "$python")/cantools"
 

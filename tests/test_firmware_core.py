@@ -11,16 +11,13 @@ from pathlib import Path
 import pytest
 from e2e import p11
 
-from twmr import protocol
+from twmr import fwbuild, protocol
 
 REPO = Path(__file__).resolve().parents[1]
 CORE = REPO / "firmware" / "core"
 GENERATED = REPO / "firmware" / "generated"
 DRIVER = REPO / "firmware" / "tests" / "core_test.c"
-CFLAGS = [
-    "-std=c11", "-Wall", "-Wextra", "-Wconversion", "-Werror", "-pedantic",
-    "-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=undefined,address", "-fno-sanitize-recover=undefined",
-]  # fmt: skip
+CFLAGS = [*fwbuild.warn_flags(), "-O1", "-g", *fwbuild.sanitize_flags()]  # firmware/sources.mk
 # The names of the C tests, read from the driver's table so each is its own pytest case.
 C_TESTS = re.findall(r'^\s*\{"(\w+)", test_\w+\},', DRIVER.read_text(), re.MULTILINE)
 
@@ -32,7 +29,7 @@ def core_test(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert gcc, "gcc is required to build the firmware core tests"
     includes = [f"-I{CORE}", f"-I{GENERATED}"]
     exe = tmp_path_factory.mktemp("core") / "core_test"
-    sources = [DRIVER, CORE / "proto.c", CORE / "mode.c", CORE / "fw.c", GENERATED / "twmr.c"]
+    sources = [DRIVER, *fwbuild.frame_sources()]  # the core without the controller: the driver spies on it
     result = subprocess.run(
         [gcc, *CFLAGS, *includes, *map(str, sources), "-o", str(exe)], capture_output=True, text=True, check=False
     )

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr import fuzzprog
+from twmr import fuzzprog, fwbuild
 from twmr.designfile import load_design
 from twmr.fixedpoint import fixed_point_design
 
@@ -27,9 +27,8 @@ CORE = REPO / "firmware" / "core"
 GEN = REPO / "firmware" / "generated"
 HARNESS = REPO / "firmware" / "fuzz" / "fuzz_core.c"
 CORPUS = REPO / "firmware" / "fuzz" / "corpus"
-SOURCES = [CORE / "proto.c", CORE / "mode.c", CORE / "fw.c", CORE / "oismc.c", GEN / "twmr.c", GEN / "oismc_config.c"]
-CFLAGS = ["-std=c11", "-Wall", "-Wextra", "-Wconversion", "-Werror", "-pedantic", "-O1", "-g",
-          "-fno-omit-frame-pointer", "-fsanitize=undefined,address", "-fno-sanitize-recover=all"]  # fmt: skip
+SOURCES = fwbuild.core_sources()  # firmware/sources.mk
+CFLAGS = [*fwbuild.warn_flags(), "-O1", "-g", *fwbuild.sanitize_flags()]
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +152,7 @@ def test_the_oracle_catches_a_planted_counter_bug(tmp_path: Path):
     proto.write_text(text.replace("if (counter != expected) {",
                                   "if (counter != expected && counter != proto_next_counter(expected)) {"))  # fmt: skip
     exe = tmp_path / "fuzz_mutant"
-    srcs = [core / "proto.c", core / "mode.c", core / "fw.c", core / "oismc.c", GEN / "twmr.c", GEN / "oismc_config.c"]
+    srcs = [core / p.name if p.parent == CORE else p for p in SOURCES]
     r = subprocess.run([clang, "-std=c11", "-g", "-O1", "-fsanitize=fuzzer,address,undefined", f"-I{core}", f"-I{GEN}",
                         str(HARNESS), *map(str, srcs), "-o", str(exe)], capture_output=True, text=True)  # fmt: skip
     if r.returncode != 0 and "fuzzer" in r.stderr:

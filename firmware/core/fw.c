@@ -309,3 +309,28 @@ void fw_on_clock_lost(fw_state *st_p, fw_out_frames *out_p)
     }
     fw_flush(st_p, &tx, out_p);
 }
+
+fw_mode_t fw_mode(const fw_state *st_p)
+{
+    return st_p->mode.mode;
+}
+
+fw_fault_t fw_fault(const fw_state *st_p)
+{
+    return st_p->mode.fault;
+}
+
+uint32_t fw_steps_done(const fw_state *st_p)
+{
+    return st_p->steps_done;
+}
+
+uint32_t fw_clock_frames(const fw_state *st_p)
+{
+    return st_p->clock_frames;
+}
+
+uint32_t fw_rejects(const fw_state *st_p, proto_reject_t why)
+{
+    return (unsigned)why < (unsigned)PROTO_REJ_CLASSES ? st_p->proto.rejects[why] : 0u;
+}

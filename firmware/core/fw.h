@@ -73,14 +73,14 @@ typedef struct {
     proto_state proto;
     mode_state mode;
     oismc_state ctl;
-    uint32_t steps_done;          /* complete sensor sets since boot (the wire carries mod 2^16) */
-    uint32_t saturation_count;    /* steps whose torque hit the limit (wire: mod 2^16) */
+    uint32_t steps_done;       /* complete sensor sets since boot (the wire carries mod 2^16) */
+    uint32_t saturation_count; /* steps whose torque hit the limit (wire: mod 2^16) */
     uint8_t tx_counter[FW_TX_MESSAGES];
     uint32_t ticks_since_heartbeat;
-    uint32_t rejects_reported;    /* sum of proto.rejects when FwRejects was last sent */
-    uint32_t controller_steps;    /* calls of oismc_step (the unit test checks it) */
-    fw_clock_t clock;             /* FW_CLOCK_PORT unless fw_set_clock said otherwise */
-    uint32_t clock_frames;        /* valid SimClock frames taken (a port watches it for its timeout) */
+    uint32_t rejects_reported; /* sum of proto.rejects when FwRejects was last sent */
+    uint32_t controller_steps; /* calls of oismc_step (the unit test checks it) */
+    fw_clock_t clock;          /* FW_CLOCK_PORT unless fw_set_clock said otherwise */
+    uint32_t clock_frames;     /* valid SimClock frames taken (a port watches it for its timeout) */
 } fw_state;
 
 void fw_init(fw_state *st_p, const oismc_config *cfg_p);
@@ -93,5 +93,13 @@ void fw_on_tx_failed(fw_state *st_p, fw_out_frames *out_p);
 /* FW_CLOCK_CAN: no valid SimClock for the port's timeout. In RUN: latch FAULT
  * (CLOCK_LOST), emit the zero torque and status; outside RUN: nothing. */
 void fw_on_clock_lost(fw_state *st_p, fw_out_frames *out_p);
+
+/* Read-only views of the core state: ports use these, never fw_state's members. */
+fw_mode_t fw_mode(const fw_state *st_p);
+fw_fault_t fw_fault(const fw_state *st_p);
+uint32_t fw_steps_done(const fw_state *st_p);
+uint32_t fw_clock_frames(const fw_state *st_p);
+/* Frames rejected in class `why` since boot (wrapping uint32). */
+uint32_t fw_rejects(const fw_state *st_p, proto_reject_t why);
 
 #endif /* TWMR_FW_H */

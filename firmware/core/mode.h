@@ -59,9 +59,9 @@ typedef enum {
 
 typedef struct {
     fw_mode_t mode;
-    fw_fault_t fault;        /* FW_FAULT_NONE unless mode is FAULT */
-    uint8_t missed_periods;  /* consecutive ticks in RUN without a control step */
-    bool stepped;            /* a control step ran since the last tick */
+    fw_fault_t fault;       /* FW_FAULT_NONE unless mode is FAULT */
+    uint8_t missed_periods; /* consecutive ticks in RUN without a control step */
+    bool stepped;           /* a control step ran since the last tick */
 } mode_state;
 
 void mode_init(mode_state *st_p);

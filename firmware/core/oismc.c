@@ -185,13 +185,12 @@ void oismc_step(const oismc_config *cfg_p, oismc_state *st_p, const oismc_input 
 
     /* 1. error state e = x - x_ref from the raw integers (interfaces.md mapping) */
     st_p->e[0] = narrow_in(mul_in(cfg_p->in_tilt_pitch, in_p->pitch_raw), OISMC_SHIFT_IN0, st_p, OISMC_FLAG_E(0));
-    st_p->e[1] = narrow_in(mul_in(cfg_p->in_rate_pitch_rate, in_p->pitch_rate_raw), OISMC_SHIFT_IN1, st_p,
-                           OISMC_FLAG_E(1));
-    st_p->e[2] = narrow_in(mul_in(cfg_p->in_pos_enc_left, in_p->enc_left_raw)
-                               + mul_in(cfg_p->in_pos_enc_right, in_p->enc_right_raw)
-                               + mul_in(cfg_p->in_pos_pitch, in_p->pitch_raw)
-                               + mul_in(cfg_p->in_pos_ref, in_p->position_ref_raw),
-                           OISMC_SHIFT_IN2, st_p, OISMC_FLAG_E(2));
+    st_p->e[1] =
+        narrow_in(mul_in(cfg_p->in_rate_pitch_rate, in_p->pitch_rate_raw), OISMC_SHIFT_IN1, st_p, OISMC_FLAG_E(1));
+    st_p->e[2] = narrow_in(
+        mul_in(cfg_p->in_pos_enc_left, in_p->enc_left_raw) + mul_in(cfg_p->in_pos_enc_right, in_p->enc_right_raw)
+            + mul_in(cfg_p->in_pos_pitch, in_p->pitch_raw) + mul_in(cfg_p->in_pos_ref, in_p->position_ref_raw),
+        OISMC_SHIFT_IN2, st_p, OISMC_FLAG_E(2));
     st_p->e[3] = narrow_in(mul_in(cfg_p->in_vel_speed_left, in_p->speed_left_raw)
                                + mul_in(cfg_p->in_vel_speed_right, in_p->speed_right_raw)
                                + mul_in(cfg_p->in_vel_pitch_rate, in_p->pitch_rate_raw),
@@ -211,9 +210,9 @@ void oismc_step(const oismc_config *cfg_p, oismc_state *st_p, const oismc_input 
      * x(0)), else s + G e - p with the previous step's s and p */
     for (i = 0u; i < 2u; i++) {
         if (st_p->primed != 0u) {
-            st_p->s[i] = narrow(dot6(cfg_p->s_e[i], st_p->e) + mul(cfg_p->s_s[i], st_p->s[i])
-                                    + mul(cfg_p->s_p[i], st_p->p[i]),
-                                OISMC_SHIFT_S, st_p, OISMC_FLAG_S(i));
+            st_p->s[i] =
+                narrow(dot6(cfg_p->s_e[i], st_p->e) + mul(cfg_p->s_s[i], st_p->s[i]) + mul(cfg_p->s_p[i], st_p->p[i]),
+                       OISMC_SHIFT_S, st_p, OISMC_FLAG_S(i));
         } else {
             st_p->s[i] = 0;
         }

@@ -34,11 +34,11 @@ typedef int32_t oismc_acc; /* 16 x 16 -> 32 */
 #define OISMC_NORM_BITS 14
 
 /* Bits of saturation_flags: which narrowing clamped in this step (docs/fixed-point.md section 3). */
-#define OISMC_FLAG_E(j) (1u << (j))               /* e[0..5]: tilt .. yaw rate */
-#define OISMC_FLAG_UE(i) (1u << (6 + (i)))        /* nominal torque u_e[0..1] */
-#define OISMC_FLAG_S(i) (1u << (8 + (i)))         /* sliding variable s[0..1] */
-#define OISMC_FLAG_US(i) (1u << (10 + (i)))       /* switching torque u_s[0..1] */
-#define OISMC_FLAG_P(i) (1u << (12 + (i)))        /* prediction p[0..1] */
+#define OISMC_FLAG_E(j) (1u << (j))                   /* e[0..5]: tilt .. yaw rate */
+#define OISMC_FLAG_UE(i) (1u << (6 + (i)))            /* nominal torque u_e[0..1] */
+#define OISMC_FLAG_S(i) (1u << (8 + (i)))             /* sliding variable s[0..1] */
+#define OISMC_FLAG_US(i) (1u << (10 + (i)))           /* switching torque u_s[0..1] */
+#define OISMC_FLAG_P(i) (1u << (12 + (i)))            /* prediction p[0..1] */
 #define OISMC_FLAG_TORQUE_LIMIT(i) (1u << (14 + (i))) /* torque_raw[i] hit the torque limit */
 
 /* Raw sensor and setpoint integers in the wire units of docs/interfaces.md. */
@@ -60,15 +60,15 @@ typedef struct {
 typedef struct {
     uint32_t design_tag; /* == OISMC_DESIGN_TAG of the matching oismc_config.h */
     /* input stage: int32 coefficients, int64 accumulators, -> e[0..5] */
-    int32_t in_tilt_pitch;                        /* e[0] tilt = pitch */
-    int32_t in_rate_pitch_rate;                   /* e[1] tilt rate = pitch rate */
-    int32_t in_pos_enc_left, in_pos_enc_right;    /* e[2] = R (enc mean + pitch) - position_ref */
+    int32_t in_tilt_pitch;                     /* e[0] tilt = pitch */
+    int32_t in_rate_pitch_rate;                /* e[1] tilt rate = pitch rate */
+    int32_t in_pos_enc_left, in_pos_enc_right; /* e[2] = R (enc mean + pitch) - position_ref */
     int32_t in_pos_pitch, in_pos_ref;
     int32_t in_vel_speed_left, in_vel_speed_right; /* e[3] = R (speed mean + pitch rate) */
     int32_t in_vel_pitch_rate;
-    int32_t in_yaw_enc_left, in_yaw_enc_right;    /* e[4] = R (enc_l - enc_r) / D - heading_ref */
+    int32_t in_yaw_enc_left, in_yaw_enc_right; /* e[4] = R (enc_l - enc_r) / D - heading_ref */
     int32_t in_yaw_ref;
-    int32_t in_yaw_rate;                          /* e[5] yaw rate = gyro */
+    int32_t in_yaw_rate; /* e[5] yaw rate = gyro */
     /* u_e = -K e */
     oismc_word ue_e[2][6];
     /* s = s + G e - p */

@@ -12,7 +12,7 @@
 #   --check   only check; never install (prints the apt-get line to run)
 set -euo pipefail
 
-apt_pkgs=(gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)
+apt_pkgs=(gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm clang-format-14)
 check_only=0
 for a in "$@"; do
     case "$a" in

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import codegen
+from . import codegen, fwbuild
 from .designfile import REPO_ROOT, DesignFile
 from .errors import SimulationDiverged, ToolMissing, TwmrError
 from .fixedpoint import FixedPointDesign, OismcConfig, fixed_point_design
@@ -36,9 +36,9 @@ from .twin import RESULT_WORDS, VECTOR_WORDS, TwinController, step_batch, step_v
 BUILD_DIR = REPO_ROOT / "build" / "verify"
 CORE_DIR = REPO_ROOT / "firmware" / "core"
 HARNESS_SOURCE = REPO_ROOT / "firmware" / "harness" / "verify_main.c"
-#: The warning set every build of the core must pass (issue 3).
-CFLAGS = ("-std=c11", "-O2", "-Wall", "-Wextra", "-Wconversion", "-Werror", "-pedantic")
-SANITIZE = ("-fsanitize=undefined,address", "-fno-sanitize-recover=all", "-g")
+#: The warning set every build of the core must pass (firmware/sources.mk, issue 3), at -O2.
+CFLAGS = ("-O2", *fwbuild.warn_flags())
+SANITIZE = (*fwbuild.sanitize_flags(), "-g")
 #: Unsigned result columns (the harness writes their bit patterns as int32).
 UNSIGNED_RESULTS = tuple(
     i for i, n in enumerate(RESULT_WORDS) if n in {"saturation_count", "norm_shift", "root", "den", "saturation_flags"}
@@ -79,7 +79,7 @@ def build_harness(
     if gcc is None:
         raise ToolMissing("gcc is not installed (apt-get install gcc)")
     flags = (*CFLAGS, *(SANITIZE if sanitize else ()), *extra_flags)
-    sources = (CORE_DIR / "oismc.c", cfg_dir / codegen.CONFIG_SOURCE, HARNESS_SOURCE)
+    sources = (*fwbuild.controller_sources(cfg_dir), HARNESS_SOURCE)
     key = hashlib.sha256(" ".join(flags).encode())
     for src in (*sources, CORE_DIR / "oismc.h", cfg_dir / codegen.CONFIG_HEADER):
         key.update(src.read_bytes())

@@ -58,7 +58,11 @@ static void port_on_signal(int signo)
     port_stop_signal = signo;
 }
 
-typedef enum { PORT_CLOCK_WALL = 0, PORT_CLOCK_CAN = 1, PORT_CLOCK_NONE = 2 } port_clock_t;
+typedef enum {
+    PORT_CLOCK_WALL = 0,
+    PORT_CLOCK_CAN = 1,
+    PORT_CLOCK_NONE = 2
+} port_clock_t;
 
 typedef struct {
     const char *channel;
@@ -136,8 +140,8 @@ static int port_parse(int argc, char **argv, port_options *opt_p)
         } else if (strcmp(a, "--clock-timeout-ms") == 0 && v != NULL) {
             errno = 0;
             opt_p->clock_timeout_ms = strtol(v, &end, 10);
-            if (errno != 0 || end == v || *end != '\0' || opt_p->clock_timeout_ms < 0 ||
-                opt_p->clock_timeout_ms > 3600000L) {
+            if (errno != 0 || end == v || *end != '\0' || opt_p->clock_timeout_ms < 0
+                || opt_p->clock_timeout_ms > 3600000L) {
                 fprintf(stderr, "twmr-fw-linux: --clock-timeout-ms wants 0..3600000, got '%s'\n", v);
                 return -1;
             }
@@ -350,7 +354,7 @@ int main(int argc, char **argv)
     int can_fd, timer_fd;
     int rc = 0;
     double last_rx_s;
-    double clock_ref_s;        /* --clock can: last valid SimClock, or entry into RUN (wall) */
+    double clock_ref_s; /* --clock can: last valid SimClock, or entry into RUN (wall) */
     uint32_t clock_frames_seen = 0u;
     fw_mode_t mode_seen = FW_MODE_IDLE;
 
@@ -418,7 +422,7 @@ int main(int argc, char **argv)
             wait_s = left;
         }
         /* The CAN clock's backstop: in RUN, the simulator must keep time. */
-        if (opt.clock == PORT_CLOCK_CAN && opt.clock_timeout_ms > 0 && fw.mode.mode == FW_MODE_RUN) {
+        if (opt.clock == PORT_CLOCK_CAN && opt.clock_timeout_ms > 0 && fw_mode(&fw) == FW_MODE_RUN) {
             double left = clock_ref_s + (double)opt.clock_timeout_ms * 1e-3 - port_now_s();
             if (left <= 0.0) {
                 fw_out_frames out;
@@ -427,7 +431,7 @@ int main(int argc, char **argv)
                         opt.clock_timeout_ms);
                 fw_on_clock_lost(&fw, &out);
                 port_send_all(&fw, can_fd, &out, &stats);
-                mode_seen = fw.mode.mode;
+                mode_seen = fw_mode(&fw);
                 continue;
             }
             if (wait_s < 0.0 || left < wait_s) {
@@ -458,18 +462,17 @@ int main(int argc, char **argv)
             }
             if (got > 0) {
                 last_rx_s = port_now_s();
-                if (fw.clock_frames != clock_frames_seen ||
-                    (fw.mode.mode == FW_MODE_RUN && mode_seen != FW_MODE_RUN)) {
-                    clock_frames_seen = fw.clock_frames;
+                if (fw_clock_frames(&fw) != clock_frames_seen
+                    || (fw_mode(&fw) == FW_MODE_RUN && mode_seen != FW_MODE_RUN)) {
+                    clock_frames_seen = fw_clock_frames(&fw);
                     clock_ref_s = last_rx_s;
                 }
-                mode_seen = fw.mode.mode;
+                mode_seen = fw_mode(&fw);
             }
         }
         if (timer_fd >= 0 && (pfd[1].revents & POLLIN) != 0) {
             uint64_t expirations = 0u;
-            if (read(timer_fd, &expirations, sizeof(expirations)) == (ssize_t)sizeof(expirations) &&
-                expirations > 0u) {
+            if (read(timer_fd, &expirations, sizeof(expirations)) == (ssize_t)sizeof(expirations) && expirations > 0u) {
                 fw_out_frames out;
                 /* Periods this process slept through (it was not scheduled)
                  * are not the host's silence: one tick per wake-up. */
@@ -486,13 +489,13 @@ int main(int argc, char **argv)
     fprintf(stderr,
             "twmr-fw-linux: rx %" PRIu64 " tx %" PRIu64 " tx_errors %" PRIu64 " ticks %" PRIu64 " late %" PRIu64
             " steps %" PRIu32 " mode %d fault %d rejects id %" PRIu32 " dlc %" PRIu32 " crc %" PRIu32
-            " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32
-            " clock_lost %" PRIu64 "\n",
-            stats.rx_frames, stats.tx_frames, stats.tx_errors, stats.ticks, stats.ticks_late, fw.steps_done,
-            (int)fw.mode.mode, (int)fw.mode.fault, fw.proto.rejects[PROTO_REJ_WRONG_ID],
-            fw.proto.rejects[PROTO_REJ_WRONG_DLC], fw.proto.rejects[PROTO_REJ_BAD_CRC],
-            fw.proto.rejects[PROTO_REJ_REPEATED_COUNTER], fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER],
-            fw.proto.rejects[PROTO_REJ_OUT_OF_RANGE], fw.clock_frames, stats.clock_lost);
+            " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32 " clock_lost %" PRIu64
+            "\n",
+            stats.rx_frames, stats.tx_frames, stats.tx_errors, stats.ticks, stats.ticks_late, fw_steps_done(&fw),
+            (int)fw_mode(&fw), (int)fw_fault(&fw), fw_rejects(&fw, PROTO_REJ_WRONG_ID),
+            fw_rejects(&fw, PROTO_REJ_WRONG_DLC), fw_rejects(&fw, PROTO_REJ_BAD_CRC),
+            fw_rejects(&fw, PROTO_REJ_REPEATED_COUNTER), fw_rejects(&fw, PROTO_REJ_SKIPPED_COUNTER),
+            fw_rejects(&fw, PROTO_REJ_OUT_OF_RANGE), fw_clock_frames(&fw), stats.clock_lost);
     if (timer_fd >= 0) {
         close(timer_fd);
     }

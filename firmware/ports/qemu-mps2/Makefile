@@ -20,7 +20,7 @@ QEMU  ?= qemu-system-arm
 
 include $(REPO)/firmware/ports/stm32f4/arm-flags.mk
 
-CORE_SRCS := $(CORE_DIR)/oismc.c $(wildcard $(GEN_DIR)/oismc_config.c)
+CORE_SRCS := $(addprefix $(CORE_DIR)/,$(notdir $(TWMR_CONTROLLER_SRCS))) $(wildcard $(GEN_DIR)/$(TWMR_CFG_SRC))
 PORT_SRCS := $(PORT_DIR)/pil_main.c $(PORT_DIR)/semihost.c
 INCLUDES  := -I$(CORE_DIR) -I$(GEN_DIR) -I$(PORT_DIR)
 

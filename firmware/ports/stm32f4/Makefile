@@ -24,8 +24,8 @@ PYTHON  ?= python3
 
 include $(PORT_DIR)/arm-flags.mk
 
-CORE_SRCS := $(sort $(wildcard $(CORE_DIR)/*.c))
-GEN_SRCS  := $(sort $(wildcard $(GEN_DIR)/*.c))
+CORE_SRCS := $(sort $(addprefix $(CORE_DIR)/,$(notdir $(TWMR_CORE_SRCS))))
+GEN_SRCS  := $(sort $(addprefix $(GEN_DIR)/,$(notdir $(TWMR_GEN_SRCS)) $(TWMR_CFG_SRC)))
 PORT_SRCS := $(addprefix $(PORT_DIR)/,startup.c clock.c bxcan.c timebase.c main.c build_id.c)
 SRCS      := $(CORE_SRCS) $(GEN_SRCS) $(PORT_SRCS)
 INCLUDES  := -I$(CORE_DIR) -I$(GEN_DIR) -I$(PORT_DIR) -I$(BUILD)

@@ -7,7 +7,8 @@
 # size report) instead of silently using the FPU.
 ARM_ARCH    := -mcpu=cortex-m4 -mthumb -mfloat-abi=soft
 ARM_OPT     ?= -Os
-ARM_WARN    := -std=c11 -Wall -Wextra -Wconversion -Wshadow -Wstrict-prototypes -Werror -pedantic
+include $(abspath $(dir $(lastword $(MAKEFILE_LIST)))/../../sources.mk)
+ARM_WARN    := $(TWMR_WARN) -Wshadow -Wstrict-prototypes
 ARM_CFLAGS  := $(ARM_ARCH) $(ARM_OPT) -g $(ARM_WARN) -ffreestanding -ffunction-sections -fdata-sections -fno-common
 # newlib-nano supplies memcpy/memset (GCC emits calls to them even in
 # freestanding code); libgcc the 64-bit division helpers. No syscalls are
