@@ -1,13 +1,13 @@
-"""Read a 32-bit ELF firmware image and its embedded build ID with the standard library only.
+"""Read a 32-bit ELF firmware image and its embedded build ID (pyelftools underneath).
 
 ``twmr flash`` must refuse an image built for another target and ``twmr pil``
-must know what it runs, so both look inside the ELF. pyelftools would do it,
-but it is not one of the project's dependencies and the part needed is small:
-the ELF header, the program headers (what gets written where) and the section
-headers (to find ``.twmr_build_id`` and ``.isr_vector`` by name). The layout
-is the System V gABI "ELF-32 Object File Format" with the Arm additions of
-"ELF for the Arm Architecture" (AAELF32: ``EM_ARM`` = 40, ``EF_ARM_EABI_VER5``
-in ``e_flags``); only little-endian ELFCLASS32 files are accepted.
+must know what it runs, so both look inside the ELF: the ELF header, the
+program headers (what gets written where) and the sections (``.twmr_build_id``
+and ``.isr_vector`` by name). pyelftools parses the file; this module keeps
+the small view the flasher needs (``ElfImage``), the Arm checks ("ELF for the
+Arm Architecture", AAELF32: ``EM_ARM`` = 40, ``EF_ARM_EABI_VER5`` in
+``e_flags``) and one-line errors; only little-endian ELFCLASS32 files are
+accepted.
 
 The build ID (firmware/ports/stm32f4/build_id.h) is a fixed 160-byte record::
 
@@ -21,9 +21,14 @@ The build ID (firmware/ports/stm32f4/build_id.h) is a fixed 160-byte record::
 
 from __future__ import annotations
 
+import io
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from elftools.common.exceptions import ELFError, ELFParseError
+from elftools.elf.elffile import ELFFile
+from elftools.elf.enums import ENUM_E_MACHINE, ENUM_E_TYPE, ENUM_P_TYPE_BASE, ENUM_SH_TYPE_BASE
 
 from .errors import FlashError
 
@@ -42,9 +47,6 @@ BUILD_ID_SIZE = 160
 _BUILD_ID_STRUCT = struct.Struct("<8sII16s64s64s")
 assert _BUILD_ID_STRUCT.size == BUILD_ID_SIZE
 
-_EHDR = struct.Struct("<16sHHIIIIIHHHHHH")
-_PHDR = struct.Struct("<IIIIIIII")
-_SHDR = struct.Struct("<IIIIIIIIII")
 
 
 @dataclass(frozen=True)
@@ -149,6 +151,11 @@ def _bad(path: Path, why: str) -> FlashError:
     return FlashError(f"{path}: not a usable ELF image ({why})")
 
 
+def _enum(table: dict[str, int], value: object) -> int:
+    """pyelftools gives known enum values as names: back to the number."""
+    return value if isinstance(value, int) else int(table.get(str(value), -1))
+
+
 def read_elf(path: Path) -> ElfImage:
     """Parse ``path`` as a little-endian 32-bit ELF; ``FlashError`` if it is not one."""
     try:
@@ -157,45 +164,34 @@ def read_elf(path: Path) -> ElfImage:
         raise FlashError(f"{path}: no such file (build it first: make -C firmware/ports/stm32f4)") from None
     except OSError as exc:
         raise FlashError(f"{path}: cannot read ({exc.strerror})") from None
-    if len(blob) < _EHDR.size or blob[:4] != b"\x7fELF":
+    if len(blob) < 52 or blob[:4] != b"\x7fELF":
         raise _bad(path, "no ELF magic")
-    ident = blob[:16]
-    if ident[4] != 1:
+    if blob[4] != 1:
         raise _bad(path, "64-bit ELF; a Cortex-M image is ELFCLASS32")
-    if ident[5] != 1:
+    if blob[5] != 1:
         raise _bad(path, "big-endian ELF; a Cortex-M image is little-endian")
-    (_, e_type, e_machine, _ver, e_entry, e_phoff, e_shoff, e_flags, _ehsize, e_phentsize, e_phnum,
-     e_shentsize, e_shnum, e_shstrndx) = _EHDR.unpack_from(blob, 0)  # fmt: skip
-
-    def chunk(off: int, size: int, what: str) -> bytes:
-        if off < 0 or size < 0 or off + size > len(blob):
-            raise _bad(path, f"{what} lies outside the file (truncated?)")
-        return blob[off : off + size]
-
-    segments: list[Segment] = []
-    if e_phnum and e_phentsize < _PHDR.size:
-        raise _bad(path, "program header entries too small")
-    for i in range(e_phnum):
-        p_type, p_off, p_vaddr, p_paddr, p_filesz, p_memsz, p_flags, _align = _PHDR.unpack(
-            chunk(e_phoff + i * e_phentsize, _PHDR.size, "program header")
-        )
-        data = chunk(p_off, p_filesz, "segment") if p_type == PT_LOAD else b""
-        segments.append(Segment(p_type, p_vaddr, p_paddr, p_filesz, p_memsz, p_flags, data))
-
-    sections: dict[str, Section] = {}
-    if e_shnum:
-        if e_shentsize < _SHDR.size:
-            raise _bad(path, "section header entries too small")
-        raw = [_SHDR.unpack(chunk(e_shoff + i * e_shentsize, _SHDR.size, "section header")) for i in range(e_shnum)]
-        if e_shstrndx >= e_shnum:
-            raise _bad(path, "section name table index out of range")
-        strtab = chunk(raw[e_shstrndx][4], raw[e_shstrndx][5], "section name table")
-        for sh_name, sh_type, _fl, sh_addr, sh_off, sh_size, *_ in raw:
-            end = strtab.find(b"\0", sh_name)
-            name = strtab[sh_name : end if end >= 0 else len(strtab)].decode("ascii", "replace")
-            data = b"" if sh_type == SHT_NOBITS else chunk(sh_off, sh_size, f"section {name}")
-            sections[name] = Section(name, sh_type, sh_addr, sh_size, data)
-    return ElfImage(path, e_machine, e_type, e_flags, e_entry, tuple(segments), sections)
+    try:
+        elf = ELFFile(io.BytesIO(blob))
+        hdr = elf.header
+        segments = []
+        for seg in elf.iter_segments():
+            h = seg.header
+            p_type = _enum(ENUM_P_TYPE_BASE, h["p_type"])
+            data = seg.data() if p_type == PT_LOAD else b""
+            if p_type == PT_LOAD and len(data) != h["p_filesz"]:
+                raise _bad(path, "segment lies outside the file (truncated?)")
+            segments.append(Segment(p_type, h["p_vaddr"], h["p_paddr"], h["p_filesz"], h["p_memsz"], h["p_flags"], data))
+        sections: dict[str, Section] = {}
+        for sec in elf.iter_sections():
+            sh_type = _enum(ENUM_SH_TYPE_BASE, sec["sh_type"])
+            data = b"" if sh_type == SHT_NOBITS else sec.data()
+            if sh_type != SHT_NOBITS and len(data) != sec["sh_size"]:
+                raise _bad(path, f"section {sec.name} lies outside the file (truncated?)")
+            sections[sec.name] = Section(sec.name, sh_type, sec["sh_addr"], sec["sh_size"], data)
+    except (ELFError, ELFParseError, struct.error, ValueError, IndexError) as exc:
+        raise _bad(path, f"{exc} (truncated?)") from None
+    return ElfImage(path, _enum(ENUM_E_MACHINE, hdr["e_machine"]), _enum(ENUM_E_TYPE, hdr["e_type"]), hdr["e_flags"],
+                    hdr["e_entry"], tuple(segments), sections)  # fmt: skip
 
 
 def _cstr(raw: bytes) -> str:
