@@ -71,7 +71,7 @@ def test_the_models_receive_slots_are_the_c_ones(c_values: dict[str, int]) -> No
     ids = {"COMMAND": proto_mod.HOST_COMMAND_ID, "IMU": proto_mod.IMU_ID, "WHEEL_LEFT": proto_mod.WHEEL_LEFT_ID,
            "WHEEL_RIGHT": proto_mod.WHEEL_RIGHT_ID, "CLOCK": proto_mod.SIM_CLOCK_ID}  # fmt: skip
     for name, fid in ids.items():
-        assert fwmodel._RX[fid] == c_values[f"PROTO_RX_{name}"], name
+        assert fwmodel.RX_SLOTS[fid] == c_values[f"PROTO_RX_{name}"], name
 
 
 def test_the_host_side_copies_agree_with_the_headers() -> None:
@@ -84,11 +84,9 @@ def test_the_reader_finds_a_changed_header(tmp_path: Path, monkeypatch: pytest.M
         text = (fwconst.CORE_DIR / h).read_text()
         (tmp_path / h).write_text(text.replace("#define MODE_WATCHDOG_PERIODS (4u)", "#define MODE_WATCHDOG_PERIODS (6u)"))
     monkeypatch.setattr(fwconst, "CORE_DIR", tmp_path)
-    for f in (fwconst._text, fwconst.defines, fwconst.enum):
-        f.cache_clear()
+    fwconst.reload()
     try:
         assert fwconst.defines()["MODE_WATCHDOG_PERIODS"] == 6
     finally:
         monkeypatch.undo()
-        for f in (fwconst._text, fwconst.defines, fwconst.enum):
-            f.cache_clear()
+        fwconst.reload()

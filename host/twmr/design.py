@@ -15,7 +15,6 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Literal
 
-import control
 import numpy as np
 
 from .errors import DesignError, ParameterError, UsageError
@@ -43,6 +42,8 @@ class EtaBelowBoundWarning(UserWarning):
 def check_controllable(a: FloatArray, b: FloatArray) -> None:
     """Raise DesignError unless rank [B AB ... A^5 B] == n (eq. 5.2)."""
     n = a.shape[0]
+    import control  # python-control imports matplotlib: only when a gain is computed
+
     rank = int(np.linalg.matrix_rank(control.ctrb(a, b)))
     if rank != n:
         raise DesignError(f"the pair (A, B) is not controllable: controllability matrix rank {rank} < {n}")
@@ -57,6 +58,8 @@ def lqr_gain(
         raise ParameterError(f"Q must have {a.shape[0]} non-negative diagonal entries, got {list(q)}")
     if len(r) != b.shape[1] or any(v <= 0 for v in r):
         raise ParameterError(f"R must have {b.shape[1]} positive diagonal entries, got {list(r)}")
+    import control  # python-control imports matplotlib: only when a gain is computed
+
     k, _, _ = control.lqr(a, b, np.diag(q), np.diag(r))
     return np.asarray(k, dtype=float)
 
@@ -66,6 +69,8 @@ def place_gain(a: FloatArray, b: FloatArray, poles: tuple[complex, ...] = THESIS
     check_controllable(a, b)
     if len(poles) != a.shape[0]:
         raise ParameterError(f"need {a.shape[0]} poles, got {len(poles)}")
+    import control  # python-control imports matplotlib: only when a gain is computed
+
     return np.asarray(control.place(a, b, list(poles)), dtype=float)
 
 

@@ -68,7 +68,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-import control
 import numpy as np
 import scipy.linalg
 
@@ -242,6 +241,8 @@ def discretise(
             qd, rd, nd = sampled_lqr_weights(a, b, qc, rc, ts_s)
         else:
             qd, rd, nd = qc * ts_s, rc * ts_s, np.zeros(b.shape)
+        import control  # python-control imports matplotlib: only when a gain is computed
+
         kd, _, _ = control.dlqr(phi, gam, qd, rd, nd)
         k = np.asarray(kd, dtype=float)
     elif cont.nominal == "place":

@@ -40,6 +40,12 @@ def enum(name: str) -> dict[str, int]:
     raise KeyError(f"no typedef enum {name} in {', '.join(HEADERS)}")
 
 
+def reload() -> None:
+    """Forget what was read (the next ``defines``/``enum`` call reads the headers again)."""
+    for f in (_text, defines, enum):
+        f.cache_clear()
+
+
 def _define(name: str) -> int:
     try:
         return defines()[name]

@@ -35,7 +35,8 @@ from .sensors import RawInput
 from .twin import TwinController
 
 WRONG_ID, WRONG_DLC, BAD_CRC, REPEATED, SKIPPED, OUT_OF_RANGE = range(len(REJECT_CLASSES))
-_RX = {
+#: The receive slots of ``proto_rx_t`` by arbitration ID (each with its own alive-counter sequence).
+RX_SLOTS = {
     proto_mod.HOST_COMMAND_ID: 0,
     proto_mod.IMU_ID: 1,
     proto_mod.WHEEL_LEFT_ID: 2,
@@ -103,7 +104,7 @@ class FirmwareModel:
             self.s_frac = s_frac
         self.clock_can = clock_can
         self.codec = proto_mod.protocol()
-        self._seeds = {fid: e2e.data_id_seed(self.codec.data_ids[proto_mod.frame_name(fid)]) for fid in _RX}
+        self._seeds = {fid: e2e.data_id_seed(self.codec.data_ids[proto_mod.frame_name(fid)]) for fid in RX_SLOTS}
         self.twin = TwinController(self.cfg)
         self.reset()
 
@@ -144,7 +145,7 @@ class FirmwareModel:
 
     def check(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> Verdict:
         """``proto_on_frame`` without the fw.c part: the verdict, with the receiver state updated."""
-        rx = None if extended or remote else _RX.get(frame_id)
+        rx = None if extended or remote else RX_SLOTS.get(frame_id)
         if rx is None or (rx == 4 and not self.clock_can):
             return self._reject(WRONG_ID)
         if len(data) != 8:

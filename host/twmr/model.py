@@ -169,7 +169,7 @@ class Plant:
             return nonlinear_rhs(x, u, p)
         if p is self.params or p == self.params:
             return self.a @ x + self.b @ u
-        a_scale, b_scale = _variation_ratio(self.params, p)
+        a_scale, b_scale = variation_ratio(self.params, p)
         return (self.a * a_scale) @ x + (self.b * b_scale) @ u
 
     def to_dict(self) -> dict[str, object]:
@@ -184,7 +184,7 @@ class Plant:
         }
 
 
-def _variation_ratio(base: Params, varied: Params) -> tuple[FloatArray, FloatArray]:
+def variation_ratio(base: Params, varied: Params) -> tuple[FloatArray, FloatArray]:
     a0, b0 = linearise(base)
     a1, b1 = linearise(varied)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -164,7 +164,8 @@ class ClockFrame(NamedTuple):
     tick: int
 
 
-Frame = CommandFrame | TorqueFrame | ImuFrame | WheelFrame | StatusFrame | TelemetryFrame | RejectsFrame | ClockFrame
+#: A decoded payload, one of the message tuples above (the raw frame type is ``twmr.transport.Frame``).
+Decoded = CommandFrame | TorqueFrame | ImuFrame | WheelFrame | StatusFrame | TelemetryFrame | RejectsFrame | ClockFrame
 
 # The layout the fast path assumes, per message: (signal, start bit, length, signed), little endian.
 # Bytes 0 (Crc) and the low nibble of byte 1 (Counter) are common to every message.
@@ -505,7 +506,7 @@ class TwmrProtocol:
         _, b1, tick, _ = _S_CLOCK.unpack(data)
         return ClockFrame(b1 & 0xF, tick)
 
-    def decode(self, arbitration_id: int, data: bytes | bytearray) -> Frame:
+    def decode(self, arbitration_id: int, data: bytes | bytearray) -> Decoded:
         """Check and decode any message of the DBC by its ID; an unknown ID raises ``ProtocolError``."""
         if arbitration_id == TORQUE_COMMAND_ID:
             return self.decode_torque(data)

@@ -27,7 +27,7 @@ import numpy as np
 from .discrete import DiscreteDesign, FloatDiscreteController
 from .disturbances import Disturbance, Disturbances
 from .errors import ParameterError, SimulationDiverged
-from .model import FloatArray, Params, Plant, _variation_ratio
+from .model import FloatArray, Params, Plant, variation_ratio
 from .scenarios import Scenario
 from .sensors import RawInput, SensorModel
 
@@ -133,7 +133,7 @@ class _PlantStepper:
             return _nonlinear_rhs(p)
         if p == self.plant.params:
             return _linear_rhs(self.plant.a, self.plant.b)
-        ra, rb = _variation_ratio(self.plant.params, p)
+        ra, rb = variation_ratio(self.plant.params, p)
         return _linear_rhs(self.plant.a * ra, self.plant.b * rb)
 
     def _dist(self, t: float) -> tuple[float, float, float, float, float]:

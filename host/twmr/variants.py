@@ -17,7 +17,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, replace
 from typing import Any
 
-import control
 import numpy as np
 
 from .design import EtaBelowBoundWarning, OismcDesign, place_gain
@@ -117,6 +116,8 @@ def _discretise_below_floor(d: DesignFile) -> DiscreteDesign:
             qd, rd, nd = sampled_lqr_weights(a, b, qc, rc, d.ts_s)
         else:
             qd, rd, nd = qc * d.ts_s, rc * d.ts_s, np.zeros(b.shape)
+        import control  # python-control imports matplotlib: only when a gain is computed
+
         kd, _, _ = control.dlqr(phi, gam, qd, rd, nd)
         k = np.asarray(kd, dtype=float)
     else:

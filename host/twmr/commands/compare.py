@@ -20,7 +20,6 @@ from ..compare import (
     run_compare,
 )
 from ..errors import UsageError
-from ..report import check_out_dir, finite, write_report
 from ..scenarios import SCENARIOS
 from ._common import parse_float
 
@@ -150,6 +149,8 @@ def _ints(option: str, text: str | None) -> tuple[int, ...] | None:
 
 def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
+    from ..report import check_out_dir, finite, write_report  # matplotlib: only when a report is written
+
     check_out_dir(out_dir)
     jobs = cpu_count() if args.jobs is None else int(parse_float("--jobs", args.jobs, positive=True))
     if args.jobs is not None and (jobs < 1 or float(args.jobs) != jobs):
