@@ -840,12 +840,11 @@ def _differences(doc: dict[str, Any]) -> list[str]:
     return out
 
 
-def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
-    """The report's document from the comparison result and the written figure paths."""
-    doc = res.doc
+def _intro_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the run's facts and the headline."""
     cfg = doc["config"]
     an = doc["analysis"]
-    d = Document(f"Discrete vs continuous OISMC: what implementing the thesis controller costs ({cfg['plant']})")
+    cmd = " ".join(doc["command"]) if doc.get("command") else "twmr compare"
     cmd = " ".join(doc["command"]) if doc.get("command") else "twmr compare"
     d.p(
         f"Plant preset `{cfg['plant']}`, design `{cfg['design_source']}` (sha256 {cfg['design_sha256'][:12]}...), "
@@ -865,6 +864,9 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
             f"{HEADLINE}: every variant overlaid (tilt, position, yaw, torques, sliding variables)",
         )
 
+
+def _variants_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the variants and what each one runs."""
     d.h(2, "Variants")
     rows = [[f"`{v}`", LABELS[v], VARIANTS[v]] for v in VARIANT_ORDER]
     d.table(["key", "label", "what runs"], rows)
@@ -885,7 +887,10 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
     )
     d.p(f"Metric conventions: {doc['metric_conventions']}.")
 
-    # Thesis tables.
+
+def _thesis_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the thesis tables beside ours, and every variant on the headline scenario."""
+    cfg = doc["config"]
     d.h(2, "Against the thesis (Tables 5.2-5.4, section 5.6.1)")
     d.p(f"Source: {THESIS_CITATION}")
     for state, heading, table in THESIS_TABLES:
@@ -907,7 +912,11 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
                 "(×: ratio to continuous OISMC)",
             )
 
-    # Ts sweep.
+
+def _ts_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the sample time sweep."""
+    cfg = doc["config"]
+    an = doc["analysis"]
     d.h(2, "Sample time sweep")
     d.p(
         f"Ts from {cfg['ts_grid_ms'][0]:g} to {cfg['ts_grid_ms'][-1]:g} ms for the float discrete OISMC, the "
@@ -929,7 +938,10 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
         caption="summed IAE / continuous OISMC, per scenario and Ts (status when not ok)",
     )
 
-    # Word length.
+
+def _word_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: word length and fraction bits of s."""
+    an = doc["analysis"]
     d.h(2, "Word length and fraction bits")
     d.p(
         "The twin at the design's Ts with every word W bits wide (products in 2W bits, formats proposed from "
@@ -961,7 +973,9 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
         d.p("Refusals:")
         d.ul(refused)
 
-    # Robustness.
+
+def _robustness_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the robustness map against eq. 4.45."""
     d.h(2, "Robustness map: is eq. 4.45 the real boundary?")
     rob = doc["robustness"]
     d.p(
@@ -991,7 +1005,10 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
         caption="the measured boundaries against eq. 4.45 ('–': none on the grid)",
     )
 
-    # HIL.
+
+def _hil_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the firmware over CAN, and the C core replayed on the twin."""
+    an = doc["analysis"]
     d.h(2, "Firmware over CAN (HIL)")
     h = doc["hil"]
     if h["available"]:
@@ -1047,7 +1064,9 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
             "replayed on each twin run's inputs and states",
         )
 
-    # Per scenario.
+
+def _scenarios_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: every scenario in detail."""
     d.h(2, "Every scenario in detail")
     rows = []
     for name, e in doc["scenarios"].items():
@@ -1123,7 +1142,10 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
                 f"{name}: torque, its chattering (zoom), |s| against the boundary layer, twin minus float",
             )
 
-    # Reproduce.
+
+def _reproduce_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
+    """The report's section: the command that reproduces the report."""
+    cmd = " ".join(doc["command"]) if doc.get("command") else "twmr compare"
     d.h(2, "Reproduce")
     d.code(
         "\n".join(
@@ -1136,6 +1158,21 @@ def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
             ]
         )
     )
+
+
+#: The report's sections in order (each writes its part of the document).
+SECTIONS = (_intro_section, _variants_section, _thesis_section, _ts_section, _word_section, _robustness_section,
+            _hil_section, _scenarios_section, _reproduce_section)  # fmt: skip
+
+
+def build_document(res: CompareResult, figures: dict[str, str]) -> Document:
+    """The report's document from the comparison result and the written figure paths, section by section."""
+    doc = res.doc
+    d = Document(
+        f"Discrete vs continuous OISMC: what implementing the thesis controller costs ({doc['config']['plant']})"
+    )
+    for section in SECTIONS:
+        section(d, doc, figures)
     return d
 
 
