@@ -26,8 +26,8 @@ Tamper = Callable[[int, list[tuple[int, bytes]]], list[tuple[int, bytes]]]
 class ModelFirmware:
     """The firmware model as a bus node (see the module docstring)."""
 
-    def __init__(self, fx: FixedPointDesign, channel: str, *, interface: str = "virtual",
-                 tamper: Tamper | None = None, die_at_step: int | None = None, reply_delay_s: float = 0.0) -> None:  # fmt: skip
+    def __init__(self, fx: FixedPointDesign, channel: str, *, interface: str = "virtual", tamper: Tamper | None = None,
+                 die_at_step: int | None = None, reply_delay_s: float = 0.0) -> None:  # fmt: skip
         self.fx = fx
         self.channel = channel
         self.interface = interface

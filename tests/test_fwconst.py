@@ -52,7 +52,7 @@ def test_every_constant_read_from_the_headers_is_what_the_compiler_sees(c_values
 
 def test_the_reject_classes_follow_the_c_enum_in_order(c_values: dict[str, int]) -> None:
     members = sorted((v, k) for k, v in fwconst.enum("proto_reject_t").items() if k != "PROTO_REJ_CLASSES")
-    assert fwconst.REJECT_CLASSES == tuple(k.removeprefix("PROTO_REJ_").lower() for _, k in members)
+    assert tuple(k.removeprefix("PROTO_REJ_").lower() for _, k in members) == fwconst.REJECT_CLASSES
     assert len(fwconst.REJECT_CLASSES) == c_values["PROTO_REJ_CLASSES"]
     assert fwmodel.REJECT_CLASSES is fwconst.REJECT_CLASSES
 
@@ -82,7 +82,8 @@ def test_the_host_side_copies_agree_with_the_headers() -> None:
 def test_the_reader_finds_a_changed_header(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     for h in fwconst.HEADERS:
         text = (fwconst.CORE_DIR / h).read_text()
-        (tmp_path / h).write_text(text.replace("#define MODE_WATCHDOG_PERIODS (4u)", "#define MODE_WATCHDOG_PERIODS (6u)"))
+        changed = text.replace("#define MODE_WATCHDOG_PERIODS (4u)", "#define MODE_WATCHDOG_PERIODS (6u)")
+        (tmp_path / h).write_text(changed)
     monkeypatch.setattr(fwconst, "CORE_DIR", tmp_path)
     fwconst.reload()
     try:

@@ -73,7 +73,8 @@ def test_an_empty_log_is_exit_2_in_one_line(tmp_path: Path, capsys: pytest.Captu
 
 def test_a_log_without_a_torque_answer_has_nothing_to_compare(logs: dict[str, Path], tmp_path: Path) -> None:
     cut = tmp_path / "cut.log"
-    lines = [ln for ln in logs[".log"].read_text().splitlines(keepends=True) if f" {proto_mod.TORQUE_COMMAND_ID:03X}#" not in ln]
+    torque = f" {proto_mod.TORQUE_COMMAND_ID:03X}#"
+    lines = [ln for ln in logs[".log"].read_text().splitlines(keepends=True) if torque not in ln]
     cut.write_text("".join(lines))
     with pytest.raises(ReplayError, match=rf"{cut}: nothing to compare"):
         replay(cut)
@@ -96,7 +97,8 @@ def test_an_invalid_torque_frame_is_reported_at_its_line_and_the_next_frames_che
     bad = tmp_path / "crc.log"
     shutil.copy(sidecar_path(logs[".log"]), sidecar_path(bad))
     lines = logs[".log"].read_text().splitlines(keepends=True)
-    torque = [i for i, ln in enumerate(lines) if f" {proto_mod.TORQUE_COMMAND_ID:03X}#" in ln and ln.rstrip().endswith("R")]
+    tid = f" {proto_mod.TORQUE_COMMAND_ID:03X}#"
+    torque = [i for i, ln in enumerate(lines) if tid in ln and ln.rstrip().endswith("R")]
     i = torque[20]
     head, data = lines[i].rsplit("#", 1)
     payload, rx = data.split()
@@ -126,8 +128,8 @@ def test_a_run_that_could_not_open_its_bus_leaves_no_log(tmp_path: Path) -> None
 
 
 def test_a_faulted_log_replays_with_the_live_result(tmp_path: Path) -> None:
-    log = _make_log(tmp_path / "faults.log", duration_s=1.0, faults="drop=0.01,corrupt=0.02,masq=0.02,restart@0.5s+20ms",
-                    seed=4, on_fault="clear")  # fmt: skip
+    spec = "drop=0.01,corrupt=0.02,masq=0.02,restart@0.5s+20ms"
+    log = _make_log(tmp_path / "faults.log", duration_s=1.0, faults=spec, seed=4, on_fault="clear")
     rep = replay(log)
     assert rep.mismatches == 0, rep.examples
     assert rep.compared > 150

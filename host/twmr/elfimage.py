@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -151,7 +152,7 @@ def _bad(path: Path, why: str) -> FlashError:
     return FlashError(f"{path}: not a usable ELF image ({why})")
 
 
-def _enum(table: dict[str, int], value: object) -> int:
+def _enum(table: Mapping[str, int], value: object) -> int:
     """pyelftools gives known enum values as names: back to the number."""
     return value if isinstance(value, int) else int(table.get(str(value), -1))
 
@@ -180,7 +181,8 @@ def read_elf(path: Path) -> ElfImage:
             data = seg.data() if p_type == PT_LOAD else b""
             if p_type == PT_LOAD and len(data) != h["p_filesz"]:
                 raise _bad(path, "segment lies outside the file (truncated?)")
-            segments.append(Segment(p_type, h["p_vaddr"], h["p_paddr"], h["p_filesz"], h["p_memsz"], h["p_flags"], data))
+            seg_t = Segment(p_type, h["p_vaddr"], h["p_paddr"], h["p_filesz"], h["p_memsz"], h["p_flags"], data)
+            segments.append(seg_t)
         sections: dict[str, Section] = {}
         for sec in elf.iter_sections():
             sh_type = _enum(ENUM_SH_TYPE_BASE, sec["sh_type"])

@@ -188,7 +188,7 @@ def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 
     """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware."""
     cell = Cell(kind, rate, spec, scen_name, ts_ms, seed)
     scen = scenario(scen_name)
-    df, fx, exe = _cell_setup(ts_ms, scen_name)
+    df, _, exe = _cell_setup(ts_ms, scen_name)
     stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
     t0 = time.monotonic()
     try:

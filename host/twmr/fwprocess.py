@@ -127,8 +127,9 @@ class FirmwareProcess:
         return self._reap()
 
     def describe_exit(self) -> str:
-        rc = self.proc.poll() if self.proc is not None else None
-        err = self.proc.stderr.read() if self.proc is not None and self.proc.stderr is not None and rc is not None else ""
+        proc = self.proc
+        rc = proc.poll() if proc is not None else None
+        err = proc.stderr.read() if proc is not None and proc.stderr is not None and rc is not None else ""
         return f"firmware exited with status {rc}: {_tail(err)}"
 
 

@@ -454,12 +454,11 @@ class HilLoop:
 
     def _from_firmware(self, f: Frame, step: int) -> None:
         """A frame the firmware sent (matched or not): counted, then through the inbound faults to the host."""
-        if f.arbitration_id == proto_mod.TORQUE_COMMAND_ID:
-            if self.report is not None:
-                self.report.torque_frames += 1
-                tq = self.codec.decode_torque(f.data) if _crc_ok(self.codec, f) else None
-                if tq is not None and max(abs(tq.torque_left_raw), abs(tq.torque_right_raw)) > self.limit_raw:
-                    self.report.torque_excursions += 1
+        if f.arbitration_id == proto_mod.TORQUE_COMMAND_ID and self.report is not None:
+            self.report.torque_frames += 1
+            tq = self.codec.decode_torque(f.data) if _crc_ok(self.codec, f) else None
+            if tq is not None and max(abs(tq.torque_left_raw), abs(tq.torque_right_raw)) > self.limit_raw:
+                self.report.torque_excursions += 1
         for g in self.bus.inbound(f):
             self._host_frame(g)
 
@@ -536,7 +535,8 @@ class HilLoop:
             if (tq.sensor_counter, tq.step) != (want[0], want[3]):
                 self.model.adopt_counter(proto_mod.TORQUE_COMMAND_ID, tq.counter)
                 continue
-            exp = self.model.repredict_torque(tq.counter) if self.fw is None or self.mode == "realtime" else expected[0][2]
+            adopted = self.fw is None or self.mode == "realtime"
+            exp = self.model.repredict_torque(tq.counter) if adopted else expected[0][2]
             if f.data != exp:
                 self._mismatch(step, exp, f.data, "differs from the model")
             self._from_firmware(Frame(f.arbitration_id, f.data, self.t_now), step)
@@ -617,7 +617,8 @@ class HilLoop:
 
     def _policy_after(self, k: int, state: dict[str, object]) -> bool:
         """True when the run ends after step k."""
-        if self.fault_t_s is None and proto_mod.FW_STATUS_ID not in self.rx_ids and self.model.mode == proto_mod.Mode.FAULT:
+        unwatched = proto_mod.FW_STATUS_ID not in self.rx_ids
+        if self.fault_t_s is None and unwatched and self.model.mode == proto_mod.Mode.FAULT:
             self.fault_t_s = round(k * self.ts, 9)  # the oracle is exact while nothing mismatched
             if self.report is not None:
                 self.report.fault_code = self.model.fault.name
@@ -659,7 +660,8 @@ class HilLoop:
                 c0 = perf()
                 raw = loop.sample()
                 self.xs[k] = loop.x
-                self.refs[k, 2], self.refs[k, 4] = self.pos_raw * POSITION_REF_LSB_M, self.head_raw * HEADING_REF_LSB_RAD
+                self.refs[k, 2] = self.pos_raw * POSITION_REF_LSB_M
+                self.refs[k, 4] = self.head_raw * HEADING_REF_LSB_RAD
                 self.actuator.begin()
                 c1 = perf()
                 split[0] += c1 - c0
@@ -731,8 +733,9 @@ class HilLoop:
                 n_before = self.n_mismatch
                 self.exchange(self.steps)
                 self.policy.record_errors = saved
-                if self.report is None and self.n_mismatch > n_before and self.mismatches[-1].received.startswith("no "):
-                    raise HilError(f"firmware did not answer DISABLE: {self.mismatches[-1].received}")
+                last = self.mismatches[-1].received if self.mismatches else ""
+                if self.report is None and self.n_mismatch > n_before and last.startswith("no "):
+                    raise HilError(f"firmware did not answer DISABLE: {last}")
             else:
                 end = time.monotonic() + max(0.2, self.timeout_s)
                 while (self.status is None or self.status.mode != proto_mod.Mode.IDLE) and time.monotonic() < end:

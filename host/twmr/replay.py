@@ -146,8 +146,9 @@ def _text_frames(path: Path, reader_cls: type[can.io.generic.TextIOMessageReader
 
 
 def _logged(line: int, msg: can.Message) -> LoggedFrame:
-    return LoggedFrame(line, float(msg.timestamp), -1 if msg.is_error_frame else msg.arbitration_id,
-                       bytes(msg.data or b""), bool(msg.is_rx), bool(msg.is_extended_id), bool(msg.is_remote_frame))  # fmt: skip
+    fid = -1 if msg.is_error_frame else msg.arbitration_id
+    return LoggedFrame(line, float(msg.timestamp), fid, bytes(msg.data or b""), bool(msg.is_rx),
+                       bool(msg.is_extended_id), bool(msg.is_remote_frame))  # fmt: skip
 
 
 def _blf_frames(path: Path) -> Iterator[LoggedFrame]:
@@ -155,7 +156,7 @@ def _blf_frames(path: Path) -> Iterator[LoggedFrame]:
     try:
         for i, msg in enumerate(reader, start=1):
             yield _logged(i, msg)
-    except Exception as exc:  # noqa: BLE001 (python-can's BLF parser raises what struct/zlib raise)
+    except Exception as exc:  # python-can's BLF parser raises what struct/zlib raise
         raise ReplayError(f"{path}: object {i if 'i' in locals() else 0}: cannot parse ({exc})") from None
     finally:
         reader.stop()
