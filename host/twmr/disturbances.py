@@ -41,6 +41,20 @@ class Disturbance:
         """True when ``params`` can differ from its input (lets the simulator skip the work)."""
         return False
 
+    def matched2(self, t: float) -> tuple[float, float]:
+        """``matched(t)`` as two floats (the sampled simulator's scalar fast path; same values)."""
+        if type(self).matched is Disturbance.matched:
+            return 0.0, 0.0
+        m = self.matched(t)
+        return float(m[0]), float(m[1])
+
+    def unmatched3(self, t: float) -> tuple[float, float, float]:
+        """``unmatched(t)`` as three floats (the scalar fast path; same values)."""
+        if type(self).unmatched is Disturbance.unmatched:
+            return 0.0, 0.0, 0.0
+        f = self.unmatched(t)
+        return float(f[0]), float(f[1]), float(f[2])
+
     def describe(self) -> str:
         """One human line."""
         raise NotImplementedError
@@ -57,10 +71,11 @@ class MatchedSinusoid(Disturbance):
     phase_right: float = -math.pi / 2
 
     def matched(self, t: float) -> FloatArray:
+        return np.array(self.matched2(t))
+
+    def matched2(self, t: float) -> tuple[float, float]:
         w = self.omega_rps * t
-        return np.array(
-            [self.amp_left * math.sin(w + self.phase_left), self.amp_right * math.sin(w + self.phase_right)]
-        )
+        return self.amp_left * math.sin(w + self.phase_left), self.amp_right * math.sin(w + self.phase_right)
 
     def describe(self) -> str:
         return (
@@ -76,8 +91,11 @@ class ThesisUnmatched(Disturbance):
     amplitude: float = 0.05
 
     def unmatched(self, t: float) -> FloatArray:
+        return np.array(self.unmatched3(t))
+
+    def unmatched3(self, t: float) -> tuple[float, float, float]:
         a = self.amplitude
-        return np.array([a * math.sin(3 * t), -a * math.cos(t * t), a * math.cos(2 * t)])
+        return a * math.sin(3 * t), -a * math.cos(t * t), a * math.cos(2 * t)
 
     def describe(self) -> str:
         return f"unmatched f_u = [{self.amplitude:g} sin 3t, -{self.amplitude:g} cos t^2, {self.amplitude:g} cos 2t]"
@@ -157,6 +175,18 @@ class Step(Disturbance):
         v[self.index] = self.amplitude
         return v
 
+    def matched2(self, t: float) -> tuple[float, float]:
+        if self.channel != "matched" or not self._active(t):
+            return 0.0, 0.0
+        return (self.amplitude, 0.0) if self.index == 0 else (0.0, self.amplitude)
+
+    def unmatched3(self, t: float) -> tuple[float, float, float]:
+        if self.channel != "unmatched" or not self._active(t):
+            return 0.0, 0.0, 0.0
+        v = [0.0, 0.0, 0.0]
+        v[self.index] = self.amplitude
+        return v[0], v[1], v[2]
+
     def describe(self) -> str:
         until = "" if self.t_off_s is None else f" until {self.t_off_s:g} s"
         return f"{self.channel}[{self.index}] step {self.amplitude:g} from {self.t_on_s:g} s{until}"
@@ -173,6 +203,20 @@ class Disturbances(Disturbance):
         for p in self.parts:
             total = total + p.matched(t)
         return total
+
+    def matched2(self, t: float) -> tuple[float, float]:
+        a = b = 0.0
+        for p in self.parts:
+            x, y = p.matched2(t)
+            a, b = a + x, b + y
+        return a, b
+
+    def unmatched3(self, t: float) -> tuple[float, float, float]:
+        a = b = c = 0.0
+        for p in self.parts:
+            x, y, z = p.unmatched3(t)
+            a, b, c = a + x, b + y, c + z
+        return a, b, c
 
     def unmatched(self, t: float) -> FloatArray:
         total = _ZERO3

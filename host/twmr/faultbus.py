@@ -831,6 +831,13 @@ class FaultLayer(Transport):
         self._rx_now = 0.0
         self.inbound_bus = (FaultBus(_Sink(), FaultSpec(items), seed=seed, clock=lambda: self._rx_now)
                             if items else None)  # fmt: skip
+        # The fast path: frames of IDs no outbound item can touch skip python-can entirely (and receiving
+        # does too unless a rogue node answers firmware frames), with the same accounting.
+        fw_ids = {tid, proto_mod.FW_STATUS_ID, proto_mod.FW_TELEMETRY_ID, proto_mod.FW_REJECTS_ID}
+        self._touched = {i for it in self.spec.items if it.kind != "restart" for i in it.targets}
+        self._rx_slow = any(it.kind == "masq" and fw_ids & set(it.targets) for it in self.spec.items)
+        self._has_flood = any(it.kind == "flood" for it in self.spec.items)
+        self._wire: list[Frame] = []
 
     def _set_stamp(self, t_s: float) -> None:
         self._t_stamp = t_s
@@ -839,17 +846,38 @@ class FaultLayer(Transport):
         return self._t_stamp
 
     # ------------------------------------------------------------------ Transport ----
+    def _collect(self) -> None:
+        if self.bus.wire:
+            self._wire += [_frame(w) for w in self.bus.drain_wire()]
+
     def send(self, arbitration_id: int, data: bytes) -> None:
         now = self.clock()
         self._t_stamp = now
+        bus = self.bus
+        if arbitration_id not in self._touched and not bus.pending and not self._has_flood:
+            bus._seq += 1
+            st = bus.stats
+            st.submitted += 1
+            st.released += 1
+            st.released_own += 1
+            self.inner.send(arbitration_id, data)
+            self._wire.append(Frame(arbitration_id, data, now))
+            return
         try:
-            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, timestamp=now))
+            bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, timestamp=now))
         except can.CanError as exc:
             raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
+        self._collect()
 
     def recv(self, timeout_s: float) -> Frame | None:
         self._t_stamp = self.clock()
+        if not self._rx_slow:
+            f = self.inner.recv(timeout_s)
+            if f is not None:
+                self.bus.stats.received += 1
+            return f
         msg = self.bus.recv(timeout=timeout_s)
+        self._collect()
         if msg is None:
             return None
         fid = -1 if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame else msg.arbitration_id
@@ -862,10 +890,13 @@ class FaultLayer(Transport):
         self.inner.wire.clear()
         if self.rogue is not None:
             self.rogue.wire.clear()
-        return [_frame(w) for w in self.bus.drain_wire()]
+        self._collect()
+        out, self._wire = self._wire, []
+        return out
 
     def advance(self, t_s: float) -> None:
         self.bus.advance(t_s)
+        self._collect()
 
     def inbound(self, frame: Frame) -> list[Frame]:
         ib = self.inbound_bus

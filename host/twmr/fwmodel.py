@@ -103,6 +103,9 @@ class FirmwareModel:
             self.cfg = fx
             self.s_frac = s_frac
         self.clock_can = clock_can
+        #: IDs whose frames are built (None: all); the others only advance their counters (a host that
+        #: does not listen to them needs no bytes).
+        self.listening: frozenset[int] | None = None
         self.codec = proto_mod.protocol()
         self._seeds = {fid: e2e.data_id_seed(self.codec.data_ids[proto_mod.frame_name(fid)]) for fid in RX_SLOTS}
         self.twin = TwinController(self.cfg)
@@ -247,24 +250,29 @@ class FirmwareModel:
     def _flush(self, tx: _Tx) -> list[Sent]:
         out: list[Sent] = []
         c = self.tx_counter
+        want = self.listening
         if tx.torque is not None:
             sc, tl, tr, step = tx.torque
-            out.append((proto_mod.TORQUE_COMMAND_ID, self.torque_frame(c[0], sc, tl, tr, step)))
+            if want is None or proto_mod.TORQUE_COMMAND_ID in want:
+                out.append((proto_mod.TORQUE_COMMAND_ID, self.torque_frame(c[0], sc, tl, tr, step)))
             c[0] = (c[0] + 1) % e2e.COUNTER_MODULUS
             self.last_torque_raw = (tl, tr)
             self.last_torque = tx.torque
         if tx.status:
-            data = self.codec.encode_status(c[1], int(self.mode), int(self.fault), self.steps_done,
-                                            self.saturation_count, self.incomplete_sets)  # fmt: skip
-            out.append((proto_mod.FW_STATUS_ID, data))
+            if want is None or proto_mod.FW_STATUS_ID in want:
+                data = self.codec.encode_status(c[1], int(self.mode), int(self.fault), self.steps_done,
+                                                self.saturation_count, self.incomplete_sets)  # fmt: skip
+                out.append((proto_mod.FW_STATUS_ID, data))
             c[1] = (c[1] + 1) % e2e.COUNTER_MODULUS
         if tx.telemetry is not None:
             sc, s1, s2 = tx.telemetry
-            data = self.codec.encode_telemetry(c[2], sc, self._s_to_wire(s1), self._s_to_wire(s2))
-            out.append((proto_mod.FW_TELEMETRY_ID, data))
+            if want is None or proto_mod.FW_TELEMETRY_ID in want:
+                data = self.codec.encode_telemetry(c[2], sc, self._s_to_wire(s1), self._s_to_wire(s2))
+                out.append((proto_mod.FW_TELEMETRY_ID, data))
             c[2] = (c[2] + 1) % e2e.COUNTER_MODULUS
         if tx.rejects:
-            out.append((proto_mod.FW_REJECTS_ID, self.codec.encode_rejects(c[3], tuple(self.rejects))))
+            if want is None or proto_mod.FW_REJECTS_ID in want:
+                out.append((proto_mod.FW_REJECTS_ID, self.codec.encode_rejects(c[3], tuple(self.rejects))))
             c[3] = (c[3] + 1) % e2e.COUNTER_MODULUS
             self.rejects_reported = sum(self.rejects)
         return out

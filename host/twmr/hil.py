@@ -321,6 +321,7 @@ class HilLoop:
     def listen(self, ids: Sequence[int]) -> None:
         """Receive only ``ids`` (kernel filters where the bus has them); the oracle's predictions follow."""
         self.rx_ids = tuple(ids)
+        self.model.listening = frozenset(self.rx_ids)
         self.bus.receive_only(self.rx_ids)
         # Frames queued before the change (a software filter lets them through now) answered earlier
         # frames: the oracle did not expect them for the new IDs.

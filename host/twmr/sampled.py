@@ -137,13 +137,9 @@ class _PlantStepper:
         return _linear_rhs(self.plant.a * ra, self.plant.b * rb)
 
     def _dist(self, t: float) -> tuple[float, float, float, float, float]:
-        ml = mr = f1 = f2 = f3 = 0.0
-        if self.has_m:
-            m = self.dist.matched(t)
-            ml, mr = float(m[0]), float(m[1])
-        if self.has_u:
-            f = self.dist.unmatched(t)
-            f1, f2, f3 = float(f[0]), float(f[1]), float(f[2])
+        # Scalar fast path (Disturbance.matched2/unmatched3): the same values without numpy arrays.
+        ml, mr = self.dist.matched2(t) if self.has_m else (0.0, 0.0)
+        f1, f2, f3 = self.dist.unmatched3(t) if self.has_u else (0.0, 0.0, 0.0)
         return ml, mr, f1, f2, f3
 
     def advance(self, t0: float, x: State, ul: float, ur: float) -> State:
