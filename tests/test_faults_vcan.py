@@ -2,7 +2,7 @@
 
 CI runs this suite inside the guest kernel (hil/vm/run-in-guest.sh) with
 TWMR_REQUIRE_MARKERS=vcan, so a skip fails the run. Each test is one lockstep
-run of twmr.faultrun on the sanitizer build of the firmware; the firmware
+run of the HIL loop (twmr.hil with the fault layer) on the sanitizer build of the firmware; the firmware
 model predicts every frame the firmware sends (a single differing byte is a
 mismatch), so "no mismatches" also means every rejection landed in the class
 the protocol names and every FAULT came in the period the watchdog rule says.

@@ -88,3 +88,44 @@ def test_firmware_that_dies_mid_run_is_reported_with_its_step(tmp_path: Path) ->
     wrapper.chmod(0o755)
     with pytest.raises(HilError, match=r"(exited with status|timeout: no TorqueCommand for step) "):
         run_hil("case3-matched", channel=CHANNEL, firmware=wrapper, timeout_s=0.5)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_every_log_format_of_a_firmware_run_replays_clean(suffix: str, tmp_path: Path) -> None:
+    log = tmp_path / f"run{suffix}"
+    res = run_hil("case3-matched", channel=CHANNEL, duration_s=0.5, log_path=log)
+    assert res.mismatches == 0
+    rep = replay(log)
+    assert rep.mismatches == 0 and rep.invalid_frames == 0 and rep.compared == res.steps + 1
+    assert rep.sidecar is not None and rep.sidecar["design_sha256"] == res.design_sha256
+
+
+def test_a_faulted_firmware_log_replays_with_the_live_result(tmp_path: Path) -> None:
+    log = tmp_path / "faults.log"
+    res = run_hil("case3-matched", channel=CHANNEL, duration_s=1.0, log_path=log, seed=3, on_fault="continue",
+                  faults="drop=0.01,corrupt=0.02,dup=0.02,masq=0.01,delay[torque]=1ms,dup[torque]=0.05")  # fmt: skip
+    assert res.mismatches == 0, res.mismatch_examples
+    f = res.faults
+    assert f is not None and f["false_accepts"] == 0 and f["host_rejects"]["repeated_counter"] > 0
+    rep = replay(log)
+    assert rep.mismatches == 0, rep.examples
+    assert rep.compared >= res.steps - 10
+
+
+def test_lost_torque_frames_zero_the_actuator_after_its_timeout() -> None:
+    from twmr.hostside import ACTUATOR_TIMEOUT_PERIODS
+
+    res = run_hil("case3-matched", channel=CHANNEL, duration_s=0.6, faults="burst[torque]=1s@0.3s",
+                  on_fault="continue")  # fmt: skip
+    f = res.faults
+    assert f is not None and res.mismatches == 0 and f["actuator_timeouts"] == 1
+    k = round(0.3 / 0.005)
+    assert np.all(res.u[k - 1 : k - 1 + ACTUATOR_TIMEOUT_PERIODS] == res.u[k - 1])
+    assert np.all(res.u[k - 1 + ACTUATOR_TIMEOUT_PERIODS :] == 0.0)
+
+
+def test_a_run_that_falls_returns_its_result_with_the_instant() -> None:
+    # No torque reaches the actuator from t = 0.1 s: it zeroes after its timeout and the robot falls.
+    res = run_hil("case1-tilt-position", channel=CHANNEL, duration_s=3.0, faults="burst[torque]=10s@0.1s",
+                  on_fault="continue")  # fmt: skip
+    assert res.fell_t_s is not None and res.steps == round(res.fell_t_s / 0.005)

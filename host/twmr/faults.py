@@ -1,6 +1,6 @@
 """The fault campaign: a matrix of fault kind x rate x scenario (x Ts) over vcan, and the limits of balance.
 
-Each cell is one lockstep HIL run (``twmr.faultrun``) with one fault spec,
+Each cell is one lockstep HIL run (``twmr.hil.run_hil`` with ``faults=``) with one fault spec,
 on the sanitizer build of the firmware (a UBSan/ASan report is a finding),
 and reports: frames injected, frames built to be rejected and how many were,
 false accepts (0 is the requirement for corruption and masquerade), the
