@@ -921,10 +921,13 @@ class FaultLayer(Transport):
         self.bus.receiver_reset()
 
     def stats(self) -> dict[str, object]:
-        """The injector's counts: outbound (host frames), and ``torque`` (inbound) when it acts there."""
+        """The injector's counts: outbound (host frames), ``torque`` (inbound) when it acts there; ``injected``
+        counts both directions."""
         d: dict[str, object] = dict(self.bus.stats.to_dict())
         if self.inbound_bus is not None:
-            d["torque"] = self.inbound_bus.stats.to_dict()
+            inbound = self.inbound_bus.stats
+            d["torque"] = inbound.to_dict()
+            d["injected"] = self.bus.stats.injected + inbound.injected  # both directions
         return d
 
     def events(self) -> list[FaultEvent]:

@@ -135,6 +135,8 @@ class Cell:
             "max_tilt_rad": r.get("max_tilt_rad"),
             "max_tilt_after_fault_rad": r.get("max_tilt_after_fault_rad"),
             "torque_excursions": r.get("torque_excursions", 0),
+            "torque_lost": r.get("torque_lost", 0),  #: torque frames the faults kept from the actuator
+            "actuator_timeouts": r.get("actuator_timeouts", 0),
             "crashes": r.get("firmware_crashes", 0),
             "sanitizer_reports": r.get("sanitizer_reports", 0),
             "steps": self.steps,
