@@ -45,7 +45,7 @@ def test_firmware_over_vcan_matches_twin_and_balances(name: str, tmp_path: Path)
         assert iae_hil[i] == pytest.approx(iae_twin[i], rel=0.02, abs=1e-9), state
     # The log holds every frame and replays clean.
     rep = replay(log, design=scenario_design(load_design(), scen))
-    assert rep.steps == n and rep.compared == n and rep.mismatches == 0
+    assert rep.steps == n and rep.compared == n + 1 and rep.mismatches == 0  # every step's, and DISABLE's zero torque
     assert res.rejects == {} or sum(v for k, v in res.rejects.items() if k != "counter") == 0
 
 
