@@ -109,7 +109,7 @@ def test_a_faulted_firmware_log_replays_with_the_live_result(tmp_path: Path) -> 
     assert f is not None and f["false_accepts"] == 0 and f["host_rejects"]["repeated_counter"] > 0
     rep = replay(log)
     assert rep.mismatches == 0, rep.examples
-    assert rep.compared >= res.steps - 10
+    assert rep.compared == f["torque_frames"] > 0  # every torque frame the firmware sent (lost sets have none)
 
 
 def test_lost_torque_frames_zero_the_actuator_after_its_timeout() -> None:

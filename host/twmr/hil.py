@@ -682,6 +682,7 @@ class HilLoop:
                 oracle0 = split[1]
                 if self.strict:
                     self.exchange(k)
+                    self.latency.append(time.monotonic() - t_sent)  # sensor set sent -> every answer in
                     for g in self.bus.inbound_due(t + ts):
                         self._host_frame(g)
                 elif not self.exchange_loose(k, t_sent + (self.timeout_s if lockstep else ts), set_counter):
