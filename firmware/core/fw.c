@@ -4,9 +4,6 @@
 #include "twmr.h"
 #include "twmr_e2e.h"
 
-#define FW_S_MAX (8388607) /* FwTelemetry.S1/S2 are 24-bit: saturate to +-(2^23 - 1) */
-#define FW_S_WIRE_FRAC (16)  /* FwTelemetry.S1/S2 LSB: 2^-16 N*m*s, whatever the design's format */
-
 /* The rounding shift below relies on >> of a negative int64_t being
  * arithmetic, as oismc.c does (implementation-defined in C11, GCC defines it). */
 _Static_assert(((int64_t)-3 >> 1) == -2, "arithmetic right shift of negative int64_t required");
@@ -311,4 +308,29 @@ void fw_on_clock_lost(fw_state *st_p, fw_out_frames *out_p)
         tx.status = true;
     }
     fw_flush(st_p, &tx, out_p);
+}
+
+fw_mode_t fw_mode(const fw_state *st_p)
+{
+    return st_p->mode.mode;
+}
+
+fw_fault_t fw_fault(const fw_state *st_p)
+{
+    return st_p->mode.fault;
+}
+
+uint32_t fw_steps_done(const fw_state *st_p)
+{
+    return st_p->steps_done;
+}
+
+uint32_t fw_clock_frames(const fw_state *st_p)
+{
+    return st_p->clock_frames;
+}
+
+uint32_t fw_rejects(const fw_state *st_p, proto_reject_t why)
+{
+    return (unsigned)why < (unsigned)PROTO_REJ_CLASSES ? st_p->proto.rejects[why] : 0u;
 }

@@ -1,6 +1,6 @@
 """The fault campaign: a matrix of fault kind x rate x scenario (x Ts) over vcan, and the limits of balance.
 
-Each cell is one lockstep HIL run (``twmr.faultrun``) with one fault spec,
+Each cell is one lockstep HIL run (``twmr.hil.run_hil`` with ``faults=``) with one fault spec,
 on the sanitizer build of the firmware (a UBSan/ASan report is a finding),
 and reports: frames injected, frames built to be rejected and how many were,
 false accepts (0 is the requirement for corruption and masquerade), the
@@ -32,7 +32,7 @@ from typing import Any
 from .designfile import DesignFile, load_design
 from .errors import HilError, UsageError
 from .fixedpoint import fixed_point_design
-from .hil import DEFAULT_FIRMWARE, REPO_ROOT, firmware_for, scenario_design
+from .hil import DEFAULT_FIRMWARE, REPO_ROOT, firmware_for, run_hil, scenario_design
 from .model import plant
 from .scenarios import SCENARIOS, scenario
 
@@ -135,6 +135,8 @@ class Cell:
             "max_tilt_rad": r.get("max_tilt_rad"),
             "max_tilt_after_fault_rad": r.get("max_tilt_after_fault_rad"),
             "torque_excursions": r.get("torque_excursions", 0),
+            "torque_lost": r.get("torque_lost", 0),  #: torque frames the faults kept from the actuator
+            "actuator_timeouts": r.get("actuator_timeouts", 0),
             "crashes": r.get("firmware_crashes", 0),
             "sanitizer_reports": r.get("sanitizer_reports", 0),
             "steps": self.steps,
@@ -186,16 +188,14 @@ def prepare(ts_list: Sequence[float], scenarios: Sequence[str]) -> dict[tuple[fl
 def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 5.0, seed: int = 1,
              duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None) -> Cell:  # fmt: skip
     """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware."""
-    from .faultrun import run_faulted
-
     cell = Cell(kind, rate, spec, scen_name, ts_ms, seed)
     scen = scenario(scen_name)
-    df, fx, exe = _cell_setup(ts_ms, scen_name)
+    df, _, exe = _cell_setup(ts_ms, scen_name)
     stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
     t0 = time.monotonic()
     try:
-        res = run_faulted(
-            scen, fx=fx, pl=plant(df.plant), spec=spec, seed=seed, channel=channel, firmware=exe,  # type: ignore[arg-type]
+        res = run_hil(
+            scen.name, design=df, plant_preset=df.plant, faults=spec, seed=seed, channel=channel, firmware=exe,
             duration_s=duration_s, timeout_s=2.0,
             log_path=log_dir / f"{stem}.log" if log_dir is not None else None,
             events_path=log_dir / f"{stem}.faults.jsonl" if log_dir is not None else None,

@@ -1,4 +1,4 @@
-"""``twmr replay LOG``: re-run the twin over a recorded CAN log and report torque-frame mismatches."""
+"""``twmr replay LOG``: check a recorded CAN log with the firmware oracle and report every differing frame."""
 
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ from pathlib import Path
 
 from ..designfile import load_design
 from ..errors import UsageError
-from ..hil import scenario_design
 from ..replay import replay
-from ..scenarios import SCENARIOS, scenario
+from ..scenarios import SCENARIOS
 from ._common import check_input_file
 from .hil import LOG_SUFFIXES
 
@@ -18,11 +17,14 @@ from .hil import LOG_SUFFIXES
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "replay",
-        help="check a recorded CAN log against the twin",
+        help="check a recorded CAN log against the firmware model",
         description=(
-            "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) through the "
-            "bit-exact Python twin: every TorqueCommand must equal the bytes the twin computes from the "
-            "sensor frames before it. Exit status 1 when any frame differs."
+            "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) through the firmware "
+            "model (twmr.fwmodel, the bit-exact twin inside): every frame the firmware sent must equal the "
+            "model's prediction from the frames before it. The sidecar LOG.json written next to the log says "
+            "which scenario, design and faults made it.\n\n"
+            "Exit status: 0 all frames match, 1 some differ, 2 the log cannot be checked (empty, a line that "
+            "does not parse, a content that is not its suffix's format, another design or scenario)."
         ),
         epilog="examples:\n  twmr hil case3-matched --log out/run.log\n  twmr replay --log out/run.log\n"
         "  twmr replay --log out/case4.log --scenario case4-place",
@@ -33,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the frame log, as 'twmr hil --log' wrote it (.log, .asc or .blf)")  # fmt: skip
     p.add_argument("--design", type=Path, help="design TOML of the firmware (default design/default.toml)")
     p.add_argument("--scenario", choices=list(SCENARIOS), metavar="SCENARIO",
-                   help="the scenario the log ran: selects its design variant (case 4: pole placement)")  # fmt: skip
+                   help="the scenario the log ran (default: the sidecar's): selects its design variant")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=run)
 
@@ -45,10 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.log is None:
         raise UsageError("which log? --log LOG (as 'twmr hil --log' wrote it)")
     check_input_file("--log", args.log, LOG_SUFFIXES)
-    df = load_design(args.design)
-    if args.scenario is not None:
-        df = scenario_design(df, scenario(args.scenario))
-    res = replay(args.log, design=df)
+    res = replay(args.log, design=load_design(args.design), scenario_name=args.scenario)
     if args.json:
         print(json.dumps(res.to_dict(), indent=2))
     else:
@@ -56,6 +55,9 @@ def run(args: argparse.Namespace) -> int:
             f"{args.log}: {res.frames} frames, {res.steps} sensor sets, {res.compared} torque frames compared, "
             f"{res.mismatches} mismatches, {res.invalid_frames} invalid frames, {res.unanswered_sets} unanswered sets"
         )
+        for inv in res.invalid:
+            print(f"  {args.log}:{inv['line']}: t = {inv['t']:.6f} s: invalid {inv['id']} {inv['data']}: {inv['why']}")
         for ex in res.examples:
-            print(f"  step {ex['step']}: expected {ex['expected']}, got {ex['received']}")
+            print(f"  {args.log}:{ex['line']}: t = {ex['t']:.6f} s: step {ex['step']} {ex['id']}: "
+                  f"expected {ex['expected'] or '-'}, got {ex['received']} ({ex['why']})")  # fmt: skip
     return 1 if res.mismatches else 0
