@@ -69,6 +69,7 @@ BAD_DESIGNS: dict[str, str] = {
     "margin-below-1": "[fixedpoint]\nmargin = 0.5\n",
     "range-negative": "[ranges]\ntilt_rad = -1.0\n",
     "range-unknown": "[ranges]\ntilt_deg = 1.0\n",
+    "range-huge": "[ranges]\ntilt_rad = 1e308\n",  # the design-file fuzzer found it: a traceback (inf)
     "format-float": "[formats]\ns = 1.5\n",
     "format-huge": "[formats]\ns = 90\n",
     "format-unknown": "[formats]\nspeed = 20\n",

@@ -39,6 +39,10 @@ RANGE_SIGNALS: tuple[tuple[str, str, float | None], ...] = (
 SIGNAL_NAMES = tuple(n for n, _, _ in RANGE_SIGNALS)
 
 
+#: The largest declarable range (any unit): far beyond every signal of a robot, far below a double's overflow.
+RANGE_MAX = 1e6
+
+
 def _default_ranges() -> dict[str, float | None]:
     return {n: r for n, _, r in RANGE_SIGNALS}
 
@@ -232,6 +236,8 @@ def parse_design(data: dict[str, Any], source: str = "<dict>") -> DesignFile:
         rv = _number(f"ranges.{key}", value)
         if rv <= 0:
             raise CodegenError(f"{source}: range ranges.{key} must be positive, got {rv:g}")
+        if rv > RANGE_MAX:  # ranges scale derived ranges: beyond this they overflow a double, not just a word
+            raise CodegenError(f"{source}: range ranges.{key} = {rv:g} is beyond {RANGE_MAX:g}; no Q format holds it")
         ranges[keys[key]] = rv
     formats: dict[str, int] = {}
     for key, value in dict(data.get("formats", {})).items():
