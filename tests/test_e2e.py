@@ -1,10 +1,10 @@
-"""E2E protection (twmr.e2e) against the autosar-e2e oracle and the AUTOSAR CRC8 check values."""
+"""E2E protection (twmr.e2e) against the autosar-e2e oracle (its CRC-8H2F) and the AUTOSAR check values."""
 
 from __future__ import annotations
 
 import pytest
 from e2e import p11
-from e2e.crc import calculate_crc8
+from e2e.crc import calculate_crc8_h2f
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -15,46 +15,54 @@ data_ids = st.integers(0, 0xFFFF)
 counters = st.integers(0, 14)
 
 
-def test_crc8_j1850_check_value_is_0x4b():
-    # AUTOSAR SWS CRC Library, Crc_CalculateCRC8 (SAE J1850): check value of "123456789".
-    assert e2e.crc8_j1850(b"123456789") == 0x4B
-    assert calculate_crc8(b"123456789") == 0x4B
+def test_crc8h2f_check_value_is_0xdf():
+    # AUTOSAR SWS CRC Library, Crc_CalculateCRC8H2F: check value of "123456789" 0xDF, magic check 0x42.
+    assert e2e.crc8h2f(b"123456789") == 0xDF
+    assert calculate_crc8_h2f(b"123456789") == 0xDF
 
 
-def test_crc8_j1850_published_vectors():
-    # AUTOSAR SWS CRC Library, table of 8-bit SAE J1850 results.
+def test_crc8h2f_published_vectors():
+    # AUTOSAR SWS CRC Library, table of 8-bit 0x2F polynomial CRC results.
     vectors = {
-        bytes([0x00, 0x00, 0x00, 0x00]): 0x59,
-        bytes([0xF2, 0x01, 0x83]): 0x37,
-        bytes([0x0F, 0xAA, 0x00, 0x55]): 0x79,
-        bytes([0x00, 0xFF, 0x55, 0x11]): 0xB8,
-        bytes([0x33, 0x22, 0x55, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE, 0xFF]): 0xCB,
-        bytes([0x92, 0x6B, 0x55]): 0x8C,
-        bytes([0xFF, 0xFF, 0xFF, 0xFF]): 0x74,
+        bytes([0x00, 0x00, 0x00, 0x00]): 0x12,
+        bytes([0xF2, 0x01, 0x83]): 0xC2,
+        bytes([0x0F, 0xAA, 0x00, 0x55]): 0xC6,
+        bytes([0x00, 0xFF, 0x55, 0x11]): 0x77,
+        bytes([0x33, 0x22, 0x55, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE, 0xFF]): 0x11,
+        bytes([0x92, 0x6B, 0x55]): 0x33,
+        bytes([0xFF, 0xFF, 0xFF, 0xFF]): 0x6C,
     }
     for data, crc in vectors.items():
-        assert e2e.crc8_j1850(data) == crc, data.hex()
-        assert calculate_crc8(data) == crc, data.hex()
+        assert e2e.crc8h2f(data) == crc, data.hex()
+        assert calculate_crc8_h2f(data) == crc, data.hex()
 
 
-def test_profile11_register_has_no_init_and_no_final_xor():
-    # The bare register of the E2E CRC (init 0x00, no XOR) on "123456789": CRC-8/GSM-A's check value.
-    assert e2e.crc8_update(0x00, b"123456789") == 0x37
+def test_e2e_register_has_no_init_and_no_final_xor():
+    # The bare register of the E2E CRC (init 0x00, no XOR) on "123456789".
+    assert e2e.crc8_update(0x00, b"123456789") == calculate_crc8_h2f(b"123456789", 0xFF, False) ^ 0xFF == 0x3E
 
 
 @given(st.binary(max_size=64))
-def test_crc8_matches_oracle(data: bytes):
-    assert e2e.crc8_j1850(data) == calculate_crc8(data)
+def test_crc8h2f_matches_oracle(data: bytes):
+    assert e2e.crc8h2f(data) == calculate_crc8_h2f(data)
+
+
+def _oracle_protect(payload: bytes, data_id: int, counter: int) -> bytes:
+    """autosar-e2e's Crc_CalculateCRC8H2F chained as docs/protocol.md says: start 0xFF with IsFirstCall FALSE
+    (the register starts at 0x00), data ID low, high, bytes 1..7, the result XORed with 0xFF."""
+    out = bytearray(payload)
+    out[1] = (out[1] & 0xF0) | counter
+    crc = calculate_crc8_h2f(bytes([data_id & 0xFF]), 0xFF, False)
+    crc = calculate_crc8_h2f(bytes([data_id >> 8]), crc, False)
+    crc = calculate_crc8_h2f(bytes(out[1:]), crc, False)
+    out[0] = crc ^ 0xFF
+    return bytes(out)
 
 
 @given(payloads, data_ids, counters)
-def test_protect_matches_autosar_e2e_profile11(payload: bytes, data_id: int, counter: int):
+def test_protect_matches_the_autosar_e2e_crc8h2f(payload: bytes, data_id: int, counter: int):
     ours = e2e.protect(data_id, payload, counter)
-    oracle = bytearray(payload)
-    oracle[1] = (oracle[1] & 0xF0) | counter
-    p11.e2e_p11_protect(oracle, data_id, data_id_mode=p11.E2E_P11_DATAID_BOTH, length=8, increment_counter=False)
-    assert ours == bytes(oracle)
-    assert p11.e2e_p11_check(bytearray(ours), data_id, length=8)
+    assert ours == _oracle_protect(payload, data_id, counter)
     assert e2e.check(data_id, ours)
     assert e2e.counter_of(ours) == counter
     assert ours[1] >> 4 == payload[1] >> 4 and ours[2:] == payload[2:]  # payload bits kept
@@ -65,7 +73,6 @@ def test_any_single_bit_flip_is_detected(payload: bytes, data_id: int, counter: 
     frame = bytearray(e2e.protect(data_id, payload, counter))
     frame[bit // 8] ^= 1 << (bit % 8)
     assert not e2e.check(data_id, frame)
-    assert not p11.e2e_p11_check(frame, data_id, length=8)
 
 
 @given(payloads, data_ids, data_ids, counters)
@@ -81,7 +88,6 @@ def test_counter_15_fails_the_check_even_with_a_matching_crc():
     frame[1] = 0x0F
     frame[0] = e2e.e2e_crc(0x5402, frame)
     assert not e2e.check(0x5402, frame)
-    assert not p11.e2e_p11_check(frame, 0x5402, length=8)
     with pytest.raises(ValueError, match=r"0\.\.14"):
         e2e.protect(0x5402, bytes(8), 15)
 

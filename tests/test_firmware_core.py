@@ -9,8 +9,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
-from e2e import p11
 
+import e2e_oracle
 from twmr import protocol
 
 REPO = Path(__file__).resolve().parents[1]
@@ -64,7 +64,7 @@ def test_emitted_frames_decode_and_pass_the_autosar_oracle(core_test: Path):
     seen: defaultdict[int, int] = defaultdict(int)
     for frame_id, data in frames:
         data_id = proto.data_ids[protocol.frame_name(frame_id)]
-        assert p11.e2e_p11_check(bytearray(data), data_id, length=8), (hex(frame_id), data.hex())
+        assert e2e_oracle.check(data, data_id), (hex(frame_id), data.hex())
         decoded = proto.decode(frame_id, data)
         if frame_id in last_counter:  # each message has its own alive counter, +1 per frame
             assert decoded.counter == (last_counter[frame_id] + 1) % 15

@@ -7,10 +7,10 @@ import time
 from pathlib import Path
 
 import pytest
-from e2e import p11
 from hypothesis import given
 from hypothesis import strategies as st
 
+import e2e_oracle
 from twmr import e2e, protocol
 from twmr.errors import ProtocolError
 from twmr.protocol import (
@@ -50,9 +50,10 @@ def test_dbc_has_the_documented_messages(proto: protocol.TwmrProtocol):
         "FwTelemetry": 0x106,
         "FwRejects": 0x107,
         "SimClock": 0x108,
+        "FwIdentity": 0x109,
     }
     assert all(m.length == 8 and not m.is_extended_frame for m in proto.db.messages)
-    assert sorted(proto.data_ids.values()) == list(range(0x5400, 0x5409))
+    assert sorted(proto.data_ids.values()) == list(range(0x5400, 0x540A))
 
 
 def test_dbc_scale_factors_state_the_wire_units(proto: protocol.TwmrProtocol):
@@ -87,7 +88,7 @@ def test_sensor_fast_path_matches_cantools(c, pitch, rate, yaw, enc_l, spd_l, en
     assert left == proto.encode_raw("WheelLeft", {"EncAngle": enc_l, "Speed": spd_l}, c)
     assert right == proto.encode_raw("WheelRight", {"EncAngle": enc_r, "Speed": spd_r}, c)
     for frame_id, data in zip(SENSOR_IDS, (imu, left, right), strict=True):
-        assert p11.e2e_p11_check(bytearray(data), proto.data_ids[protocol.frame_name(frame_id)], length=8)
+        assert e2e_oracle.check(data, proto.data_ids[protocol.frame_name(frame_id)])
     assert proto.decode_imu(imu) == protocol.ImuFrame(c, pitch, rate, yaw)
     assert proto.decode_wheel(WHEEL_LEFT_ID, left) == protocol.WheelFrame(c, enc_l, spd_l)
     assert proto.decode_wheel(WHEEL_RIGHT_ID, right) == protocol.WheelFrame(c, enc_r, spd_r)
@@ -171,10 +172,10 @@ def test_out_of_range_frames_from_the_bus_are_refused(proto: protocol.TwmrProtoc
     with pytest.raises(ProtocolError, match=r"Imu\.Pitch = -32768 is outside its DBC range -32767\.\.32767"):
         proto.decode(IMU_ID, bad_imu)
     bad_cmd = proto.encode_raw("HostCommand", {"ModeRequest": 9}, 3, strict=False)
-    with pytest.raises(ProtocolError, match=r"ModeRequest = 9 is outside its DBC range 0\.\.3"):
+    with pytest.raises(ProtocolError, match=r"ModeRequest = 9 is outside its DBC range 0\.\.4"):
         proto.decode_command(bad_cmd)
     with pytest.raises(ProtocolError, match="mode_request"):
-        proto.encode_command(0, 4)
+        proto.encode_command(0, 5)
 
 
 def test_bad_crc_error_names_the_frame_and_both_crcs(proto: protocol.TwmrProtocol):
@@ -271,3 +272,23 @@ def test_encode_input_takes_the_sensor_model_output(proto: protocol.TwmrProtocol
     assert proto.encode_input(9, raw) == proto.encode_sensors(9, 1, 2, 3, 40000, 5, -40000, -6)
     right = proto.encode_input(9, raw)[2]
     assert proto.decode_wheel(WHEEL_RIGHT_ID, right) == protocol.WheelFrame(9, -40000, -6)
+
+
+def test_the_protocol_version_is_the_dbc_version_and_is_generated(proto: protocol.TwmrProtocol):
+    assert proto.db.version == f"twmr-{proto.version}" and proto.version == 2
+    header = protocol.generate_c_sources()[protocol.C_E2E_HEADER_NAME].decode()
+    assert f"#define TWMR_PROTOCOL_VERSION ({proto.version}u)" in header
+
+
+def test_the_identity_frame_round_trips(proto: protocol.TwmrProtocol):
+    data = proto.encode_identity(3, 2, 0xF6FF5BC0)
+    assert proto.decode(protocol.FW_IDENTITY_ID, data) == protocol.IdentityFrame(3, 2, 0xF6FF5BC0)
+    assert data == proto.encode_raw("FwIdentity", {"ProtocolVersion": 2, "DesignHash": 0xF6FF5BC0}, 3)
+
+
+def test_the_generated_crc_table_is_the_host_table():
+    header = protocol.generate_c_sources()[protocol.C_E2E_HEADER_NAME].decode()
+    body = header[header.index("TWMR_E2E_CRC8_TABLE_INIT") :]
+    values = [int(v, 16) for v in re.findall(r"0x([0-9A-F]{2})u", body)]
+    assert tuple(values[:256]) == e2e.CRC8_TABLE
+    assert f"#define TWMR_E2E_CRC8_POLY (0x{e2e.CRC8H2F_POLY:02X}u)" in header

@@ -2,15 +2,13 @@
 
 The properties the C fuzz harness checks, here for twmr.protocol / twmr.e2e /
 twmr.fwmodel: any bytes under any ID either decode or raise ProtocolError;
-whatever decodes has a correct E2E CRC and a valid counter; every 1- and
-2-bit error of a frame is detected (the CRC8's guarantee on our 64-bit
-frames, checked exhaustively), and 3-bit errors are not all (the documented
-limit); the reference receiver accepts exactly the frames the protocol says.
+whatever decodes has a correct E2E CRC and a valid counter; 1- and 2-bit
+errors never decode (the exhaustive count of every error weight is
+tests/test_crc_exhaustive.py); the reference receiver accepts exactly the
+frames the protocol says.
 """
 
 from __future__ import annotations
-
-import itertools
 
 import pytest
 from hypothesis import given, settings
@@ -83,20 +81,6 @@ def test_one_or_two_flipped_bits_never_decode(fid: int, data: bytes, counter: in
     assert not e2e.check(PROTO.data_ids[protocol.frame_name(fid)], bytes(frame))
     with pytest.raises(protocol.ProtocolError):
         PROTO.decode(fid, bytes(frame))
-
-
-def _syndrome(bits: tuple[int, ...]) -> int:
-    e = bytearray(8)
-    for b in bits:
-        e[b // 8] |= 1 << (b % 8)
-    return e2e.crc8_update(0, bytes(e[1:])) ^ e[0]  # the CRC is linear: an error is unseen iff this is 0
-
-
-def test_the_crc8_detects_every_error_of_up_to_two_bits_but_not_every_three_bit_one():
-    """Exhaustive over the 64 transmitted bits (bytes 0..7; the data ID is never sent)."""
-    assert all(_syndrome(c) != 0 for w in (1, 2) for c in itertools.combinations(range(64), w))
-    unseen3 = sum(1 for c in itertools.combinations(range(64), 3) if _syndrome(c) == 0)
-    assert unseen3 == 198  # of 41664: 0.48 %, the figure docs/faults.md quotes
 
 
 @settings(max_examples=1500, deadline=None)

@@ -22,6 +22,7 @@ typedef struct {
     uint8_t telemetry_sensor_counter;
     int32_t s_raw[2];
     bool rejects;
+    bool identity;
 } fw_pending_tx;
 
 static void fw_pending_clear(fw_pending_tx *tx_p)
@@ -37,6 +38,7 @@ static void fw_pending_clear(fw_pending_tx *tx_p)
     tx_p->s_raw[0] = 0;
     tx_p->s_raw[1] = 0;
     tx_p->rejects = false;
+    tx_p->identity = false;
 }
 
 void fw_init(fw_state *st_p, const oismc_config *cfg_p)
@@ -161,6 +163,14 @@ static void fw_flush(fw_state *st_p, const fw_pending_tx *tx_p, fw_out_frames *o
         fw_emit(st_p, out_p, FW_TX_REJECTS, TWMR_FW_REJECTS_FRAME_ID, TWMR_FW_REJECTS_E2E_DATA_ID, buf);
         st_p->rejects_reported = fw_rejects_total(st_p);
     }
+    if (tx_p->identity) {
+        struct twmr_fw_identity_t m;
+        (void)twmr_fw_identity_init(&m);
+        m.protocol_version = (uint8_t)TWMR_PROTOCOL_VERSION;
+        m.design_hash = st_p->cfg_p->design_tag; /* the first 32 bits of OISMC_DESIGN_SHA256 */
+        (void)twmr_fw_identity_pack(buf, &m, sizeof(buf));
+        fw_emit(st_p, out_p, FW_TX_IDENTITY, TWMR_FW_IDENTITY_FRAME_ID, TWMR_FW_IDENTITY_E2E_DATA_ID, buf);
+    }
 }
 
 /* An unsolicited zero torque: on entering FAULT or leaving RUN, the wheels
@@ -241,6 +251,7 @@ void fw_on_frame(fw_state *st_p, const can_frame_t *in_p, fw_out_frames *out_p)
         tx.rejects = fw_rejects_total(st_p) != st_p->rejects_reported;
         break;
     case PROTO_EV_COMMAND:
+        tx.identity = ev.mode_request == (uint8_t)MODE_REQ_IDENTIFY;
         switch (mode_on_request(&st_p->mode, ev.mode_request)) {
         case MODE_TR_ENABLED:
             /* s(0) = 0 at the first step of the run: the controller captures x(0) again. */
@@ -276,6 +287,15 @@ void fw_on_frame(fw_state *st_p, const can_frame_t *in_p, fw_out_frames *out_p)
     default:
         break;
     }
+    fw_flush(st_p, &tx, out_p);
+}
+
+void fw_on_boot(fw_state *st_p, fw_out_frames *out_p)
+{
+    fw_pending_tx tx;
+    out_p->count = 0u;
+    fw_pending_clear(&tx);
+    tx.identity = true;
     fw_flush(st_p, &tx, out_p);
 }
 

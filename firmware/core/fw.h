@@ -25,7 +25,9 @@
  *     zero TorqueCommand first);
  *   - entering FAULT outside a step (watchdog, TX failure) -> unsolicited
  *     zero TorqueCommand and FwStatus;
- *   - every FW_HEARTBEAT_TICKS ticks -> FwStatus and FwRejects.
+ *   - every FW_HEARTBEAT_TICKS ticks -> FwStatus and FwRejects;
+ *   - boot (fw_on_boot) and HostCommand IDENTIFY -> FwIdentity (protocol
+ *     version, design hash), so a host refuses a board of another protocol or design.
  */
 #ifndef TWMR_FW_H
 #define TWMR_FW_H
@@ -55,7 +57,8 @@ typedef enum {
     FW_TX_STATUS = 1,
     FW_TX_TELEMETRY = 2,
     FW_TX_REJECTS = 3,
-    FW_TX_MESSAGES = 4
+    FW_TX_IDENTITY = 4,
+    FW_TX_MESSAGES = 5
 } fw_tx_t;
 
 /* Where the control periods come from. */
@@ -82,6 +85,8 @@ typedef struct {
 void fw_init(fw_state *st_p, const oismc_config *cfg_p);
 /* Choose the clock (call after fw_init, before the first frame). */
 void fw_set_clock(fw_state *st_p, fw_clock_t clock);
+/* Once, after fw_init/fw_set_clock, when the port can send: FwIdentity. */
+void fw_on_boot(fw_state *st_p, fw_out_frames *out_p);
 void fw_on_frame(fw_state *st_p, const can_frame_t *in_p, fw_out_frames *out_p);
 void fw_on_tick(fw_state *st_p, fw_out_frames *out_p);
 /* The port could not queue a frame: latch FAULT (TX_FAILED), emit the zero torque and status. */

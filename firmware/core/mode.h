@@ -46,7 +46,8 @@ typedef enum {
     MODE_REQ_NONE = 0,
     MODE_REQ_ENABLE = 1,
     MODE_REQ_DISABLE = 2,
-    MODE_REQ_CLEAR_FAULT = 3
+    MODE_REQ_CLEAR_FAULT = 3,
+    MODE_REQ_IDENTIFY = 4 /* answered with FwIdentity by fw.c; no mode change */
 } mode_request_t;
 
 typedef enum {

@@ -5,7 +5,7 @@
  *             (HostCommand, Imu, WheelLeft, WheelRight; SimClock only when
  *             proto_state.accept_clock is set: the lockstep simulator's clock);
  *   2. DLC:   exactly 8;
- *   3. E2E:   AUTOSAR profile 11 CRC8 under the message's data ID, counter != 15;
+ *   3. E2E:   CRC-8H2F (profile 11 layout) under the message's data ID, counter != 15;
  *   4. alive counter: the successor of the last accepted counter of the same
  *             message (repeat: rejected; gap: rejected and resynchronised);
  *   5. range: every signal inside its DBC range (the generated *_is_in_range).
@@ -101,9 +101,9 @@ void proto_init(proto_state *st_p);
  * (sensors of the set plus the latched setpoints). *in_p is untouched otherwise. */
 proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_input *in_p);
 
-/* CRC8 SAE J1850 (polynomial 0x1D, MSB first) register update, no init or final XOR. */
+/* CRC-8H2F (polynomial 0x2F, MSB first) register update, no init or final XOR. */
 uint8_t proto_crc8_update(uint8_t reg, const uint8_t *data_p, size_t len);
-/* The E2E profile 11 CRC of an 8-byte frame: CRC8 from 0x00 over data ID low, high, bytes 1..7. */
+/* The E2E CRC of an 8-byte frame: CRC-8H2F from 0x00 over data ID low, high, bytes 1..7. */
 uint8_t proto_e2e_crc(uint16_t data_id, const uint8_t data[CAN_FRAME_DATA_MAX]);
 /* Write counter (low nibble of byte 1, high nibble kept) and CRC (byte 0). */
 void proto_e2e_protect(uint16_t data_id, uint8_t data[CAN_FRAME_DATA_MAX], uint8_t counter);

@@ -18,7 +18,7 @@
  *
  * The oracle (any violation is __builtin_trap(), which libFuzzer reports):
  *   - each frame's verdict equals an independent re-derivation of docs/protocol.md's rules
- *     (bitwise CRC8, own little-endian decoding, own counter reference): accepted <=> the
+ *     (bitwise CRC-8H2F, own little-endian decoding, own counter reference): accepted <=> the
  *     CRC is right, the counter is exactly the next one (or the first), every value in range;
  *     a rejection is counted in exactly the class the rules name;
  *   - every emitted frame is a standard 8-byte firmware frame with a correct E2E CRC and
@@ -53,7 +53,7 @@ static const uint32_t FUZZ_IDS[16] = {0x100u, 0x101u, 0x102u, 0x103u, 0x104u, 0x
                                       0x108u, 0x109u, 0x10Fu, 0x000u, 0x7FFu, 0x102u, 0x103u, 0x104u};
 
 /* ---------------------------------------------------------------- independent oracle */
-/* Bit by bit, MSB first, polynomial 0x1D: no table shared with proto.c. */
+/* Bit by bit, MSB first, CRC-8H2F (TWMR_E2E_CRC8_POLY): no table shared with proto.c. */
 static uint8_t oracle_crc8(uint16_t data_id, const uint8_t *d)
 {
     uint8_t buf[9];
@@ -65,7 +65,7 @@ static uint8_t oracle_crc8(uint16_t data_id, const uint8_t *d)
     for (i = 0u; i < 9u; i++) {
         reg = (uint8_t)(reg ^ buf[i]);
         for (b = 0u; b < 8u; b++) {
-            reg = (uint8_t)((reg & 0x80u) != 0u ? (uint8_t)(reg << 1) ^ 0x1Du : (uint8_t)(reg << 1));
+            reg = (uint8_t)((reg & 0x80u) != 0u ? (uint8_t)(reg << 1) ^ TWMR_E2E_CRC8_POLY : (uint8_t)(reg << 1));
         }
     }
     return reg;
@@ -85,7 +85,7 @@ static int16_t le_s16(const uint8_t *p)
 /* Data ID of every message in the robot's block (0 = none). */
 static uint16_t data_id_of(uint32_t id)
 {
-    if (id >= 0x100u && id <= 0x108u) {
+    if (id >= 0x100u && id <= 0x109u) {
         return (uint16_t)(0x5400u + (id - 0x100u));
     }
     return 0u;
@@ -96,8 +96,8 @@ typedef struct {
     uint8_t last[5];
     bool clock_seen;
     uint32_t clock_tick;
-    bool tx_seen[4];
-    uint8_t tx_last[4];
+    bool tx_seen[5];
+    uint8_t tx_last[5];
 } oracle_state;
 
 /* The index of a consumed message (the order of proto_rx_t), or -1. */
@@ -148,7 +148,7 @@ static int oracle_verdict(oracle_state *o, const can_frame_t *f, bool clock_can)
     o->last[rx] = counter;
     switch (rx) {
     case 0:
-        if ((d[1] >> 4) > 3u || le_s32(&d[2]) == INT32_MIN || le_s16(&d[6]) == INT16_MIN) {
+        if ((d[1] >> 4) > 4u || le_s32(&d[2]) == INT32_MIN || le_s16(&d[6]) == INT16_MIN) {
             return PROTO_REJ_OUT_OF_RANGE;
         }
         return -1;
@@ -191,6 +191,8 @@ static int tx_index(uint32_t id)
         return 2;
     case 0x107u:
         return 3;
+    case 0x109u:
+        return 4;
     default:
         return -1;
     }
@@ -220,6 +222,9 @@ static void oracle_outputs(oracle_state *o, const fw_state *fw_p, const fw_out_f
             uint8_t mode = (uint8_t)(f->data[1] >> 4);
             FUZZ_CHECK(mode <= 2u);
             FUZZ_CHECK((mode == 2u) == (f->data[2] != 0u));
+        } else if (f->id == 0x109u) {
+            uint32_t hash = (uint32_t)le_s32(&f->data[3]);
+            FUZZ_CHECK(f->data[2] == TWMR_PROTOCOL_VERSION && hash == fw_p->cfg_p->design_tag && f->data[7] == 0u);
         }
         if (trace != NULL) {
             unsigned j;

@@ -202,12 +202,12 @@ bool twmr_host_command_counter_is_in_phys_range(double value)
 
 bool twmr_host_command_mode_request_is_in_range(uint8_t value)
 {
-    return (value <= 3u);
+    return (value <= 4u);
 }
 
 bool twmr_host_command_mode_request_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 3.0));
+    return ((value >= 0.0) && (value <= 4.0));
 }
 
 bool twmr_host_command_position_ref_is_in_range(int32_t value)
@@ -1176,6 +1176,103 @@ bool twmr_sim_clock_tick_is_in_range(uint32_t value)
 }
 
 bool twmr_sim_clock_tick_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 4294967295.0));
+}
+
+int twmr_fw_identity_pack(
+    uint8_t *dst_p,
+    const struct twmr_fw_identity_t *src_p,
+    size_t size)
+{
+    if (size < 8u) {
+        return (-EINVAL);
+    }
+
+    memset(&dst_p[0], 0, 8);
+
+    dst_p[0] |= pack_left_shift_u8(src_p->crc, 0u, 0xffu);
+    dst_p[1] |= pack_left_shift_u8(src_p->counter, 0u, 0x0fu);
+    dst_p[2] |= pack_left_shift_u8(src_p->protocol_version, 0u, 0xffu);
+    dst_p[3] |= pack_left_shift_u32(src_p->design_hash, 0u, 0xffu);
+    dst_p[4] |= pack_right_shift_u32(src_p->design_hash, 8u, 0xffu);
+    dst_p[5] |= pack_right_shift_u32(src_p->design_hash, 16u, 0xffu);
+    dst_p[6] |= pack_right_shift_u32(src_p->design_hash, 24u, 0xffu);
+
+    return (8);
+}
+
+int twmr_fw_identity_unpack(
+    struct twmr_fw_identity_t *dst_p,
+    const uint8_t *src_p,
+    size_t size)
+{
+    if (size < 8u) {
+        return (-EINVAL);
+    }
+
+    dst_p->crc = unpack_right_shift_u8(src_p[0], 0u, 0xffu);
+    dst_p->counter = unpack_right_shift_u8(src_p[1], 0u, 0x0fu);
+    dst_p->protocol_version = unpack_right_shift_u8(src_p[2], 0u, 0xffu);
+    dst_p->design_hash = unpack_right_shift_u32(src_p[3], 0u, 0xffu);
+    dst_p->design_hash |= unpack_left_shift_u32(src_p[4], 8u, 0xffu);
+    dst_p->design_hash |= unpack_left_shift_u32(src_p[5], 16u, 0xffu);
+    dst_p->design_hash |= unpack_left_shift_u32(src_p[6], 24u, 0xffu);
+
+    return (0);
+}
+
+int twmr_fw_identity_init(struct twmr_fw_identity_t *msg_p)
+{
+    if (msg_p == NULL) return -1;
+
+    memset(msg_p, 0, sizeof(struct twmr_fw_identity_t));
+
+    return 0;
+}
+
+bool twmr_fw_identity_crc_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool twmr_fw_identity_crc_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 255.0));
+}
+
+bool twmr_fw_identity_counter_is_in_range(uint8_t value)
+{
+    return (value <= 14u);
+}
+
+bool twmr_fw_identity_counter_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 14.0));
+}
+
+bool twmr_fw_identity_protocol_version_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool twmr_fw_identity_protocol_version_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 255.0));
+}
+
+bool twmr_fw_identity_design_hash_is_in_range(uint32_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool twmr_fw_identity_design_hash_is_in_phys_range(double value)
 {
     return ((value >= 0.0) && (value <= 4294967295.0));
 }

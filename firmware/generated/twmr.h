@@ -54,6 +54,7 @@ extern "C" {
 #define TWMR_FW_TELEMETRY_FRAME_ID (0x106u)
 #define TWMR_FW_REJECTS_FRAME_ID (0x107u)
 #define TWMR_SIM_CLOCK_FRAME_ID (0x108u)
+#define TWMR_FW_IDENTITY_FRAME_ID (0x109u)
 
 /* Frame lengths in bytes. */
 #define TWMR_HOST_COMMAND_LENGTH (8u)
@@ -65,6 +66,7 @@ extern "C" {
 #define TWMR_FW_TELEMETRY_LENGTH (8u)
 #define TWMR_FW_REJECTS_LENGTH (8u)
 #define TWMR_SIM_CLOCK_LENGTH (8u)
+#define TWMR_FW_IDENTITY_LENGTH (8u)
 
 /* Extended or standard frame types. */
 #define TWMR_HOST_COMMAND_IS_EXTENDED (0)
@@ -76,6 +78,7 @@ extern "C" {
 #define TWMR_FW_TELEMETRY_IS_EXTENDED (0)
 #define TWMR_FW_REJECTS_IS_EXTENDED (0)
 #define TWMR_SIM_CLOCK_IS_EXTENDED (0)
+#define TWMR_FW_IDENTITY_IS_EXTENDED (0)
 
 /* Frame cycle times in milliseconds. */
 #define TWMR_TORQUE_COMMAND_CYCLE_TIME_MS (5u)
@@ -92,6 +95,7 @@ extern "C" {
 #define TWMR_HOST_COMMAND_MODE_REQUEST_ENABLE_CHOICE (1u)
 #define TWMR_HOST_COMMAND_MODE_REQUEST_DISABLE_CHOICE (2u)
 #define TWMR_HOST_COMMAND_MODE_REQUEST_CLEAR_FAULT_CHOICE (3u)
+#define TWMR_HOST_COMMAND_MODE_REQUEST_IDENTIFY_CHOICE (4u)
 
 #define TWMR_FW_STATUS_MODE_IDLE_CHOICE (0u)
 #define TWMR_FW_STATUS_MODE_RUN_CHOICE (1u)
@@ -113,6 +117,7 @@ extern "C" {
 #define TWMR_FW_TELEMETRY_NAME "FwTelemetry"
 #define TWMR_FW_REJECTS_NAME "FwRejects"
 #define TWMR_SIM_CLOCK_NAME "SimClock"
+#define TWMR_FW_IDENTITY_NAME "FwIdentity"
 
 /* Signal Names. */
 #define TWMR_HOST_COMMAND_CRC_NAME "Crc"
@@ -162,6 +167,10 @@ extern "C" {
 #define TWMR_SIM_CLOCK_CRC_NAME "Crc"
 #define TWMR_SIM_CLOCK_COUNTER_NAME "Counter"
 #define TWMR_SIM_CLOCK_TICK_NAME "Tick"
+#define TWMR_FW_IDENTITY_CRC_NAME "Crc"
+#define TWMR_FW_IDENTITY_COUNTER_NAME "Counter"
+#define TWMR_FW_IDENTITY_PROTOCOL_VERSION_NAME "ProtocolVersion"
+#define TWMR_FW_IDENTITY_DESIGN_HASH_NAME "DesignHash"
 
 /**
  * Signals in message HostCommand.
@@ -172,7 +181,7 @@ extern "C" {
  */
 struct twmr_host_command_t {
     /**
-     * E2E profile 11 CRC8 (SAE J1850) over the data ID and bytes 1..7.
+     * E2E CRC-8H2F (poly 0x2F) over the data ID and bytes 1..7.
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -190,9 +199,9 @@ struct twmr_host_command_t {
     uint8_t counter;
 
     /**
-     * 0 none (setpoints only), 1 enable (IDLE -> RUN), 2 disable (RUN -> IDLE), 3 clear fault (FAULT -> IDLE).
+     * 0 none (setpoints only), 1 enable (IDLE -> RUN), 2 disable (RUN -> IDLE), 3 clear fault (FAULT -> IDLE), 4 identify (the firmware answers FwIdentity; no mode change).
      *
-     * Range: 0..3 (0..3 -)
+     * Range: 0..4 (0..4 -)
      * Scale: 1
      * Offset: 0
      */
@@ -585,7 +594,7 @@ struct twmr_fw_rejects_t {
     uint8_t repeated_counter;
 
     /**
-     * Alive counter not the successor of the last accepted one (frames lost); the sequence resynchronises on it.
+     * Alive counter more than MaxDeltaCounter ahead of the last accepted one (E2E WRONGSEQUENCE); the sequence resynchronises on it.
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -633,6 +642,47 @@ struct twmr_sim_clock_t {
      * Offset: 0
      */
     uint32_t tick;
+};
+
+/**
+ * Signals in message FwIdentity.
+ *
+ * Firmware identity: at boot and in answer to ModeRequest 4 (identify). The host refuses a firmware of another protocol version or design.
+ *
+ * All signal values are as on the CAN bus.
+ */
+struct twmr_fw_identity_t {
+    /**
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t crc;
+
+    /**
+     * Range: 0..14 (0..14 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t counter;
+
+    /**
+     * The protocol version the firmware was built for (the DBC VERSION twmr-N).
+     *
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint8_t protocol_version;
+
+    /**
+     * The first 32 bits of the SHA-256 of the design file the firmware was generated from (OISMC_DESIGN_SHA256).
+     *
+     * Range: 0..4294967295 (0..4294967295 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint32_t design_hash;
 };
 
 /**
@@ -2001,6 +2051,131 @@ bool twmr_sim_clock_tick_is_in_range(uint32_t value);
  * @return true if in range, false otherwise.
  */
 bool twmr_sim_clock_tick_is_in_phys_range(double value);
+
+/**
+ * Pack message FwIdentity.
+ *
+ * @param[out] dst_p Buffer to pack the message into.
+ * @param[in] src_p Data to pack.
+ * @param[in] size Size of dst_p.
+ *
+ * @return Size of packed data, or negative error code.
+ */
+int twmr_fw_identity_pack(
+    uint8_t *dst_p,
+    const struct twmr_fw_identity_t *src_p,
+    size_t size);
+
+/**
+ * Unpack message FwIdentity.
+ *
+ * @param[out] dst_p Object to unpack the message into.
+ * @param[in] src_p Message to unpack.
+ * @param[in] size Size of src_p.
+ *
+ * @return zero(0) or negative error code.
+ */
+int twmr_fw_identity_unpack(
+    struct twmr_fw_identity_t *dst_p,
+    const uint8_t *src_p,
+    size_t size);
+
+/**
+ * Init message fields to default values from FwIdentity.
+ *
+ * @param[in] msg_p Message to init.
+ *
+ * @return zero(0) on success or (-1) in case of nullptr argument.
+ */
+int twmr_fw_identity_init(struct twmr_fw_identity_t *msg_p);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_crc_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_crc_is_in_phys_range(double value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_counter_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_counter_is_in_phys_range(double value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_protocol_version_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_protocol_version_is_in_phys_range(double value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_design_hash_is_in_range(uint32_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool twmr_fw_identity_design_hash_is_in_phys_range(double value);
 
 
 #ifdef __cplusplus

@@ -472,7 +472,7 @@ static void test_out_of_range_is_rejected(void)
     expect_rejected(&f, PROTO_REJ_OUT_OF_RANGE, &ok);
     CHECK(ok);
     CHECK(spy_steps == 1u); /* the set of counter 1 never completes */
-    for (req = 4u; req < 16u; req++) {
+    for (req = 5u; req < 16u; req++) { /* 4 is IDENTIFY */
         f = command(cmd_counter, 0u, 0, 0);
         f.data[1] = (uint8_t)((f.data[1] & 0x0Fu) | (uint8_t)(req << 4));
         f.data[0] = proto_e2e_crc(TWMR_HOST_COMMAND_E2E_DATA_ID, f.data);
@@ -497,7 +497,7 @@ static void test_out_of_range_is_rejected(void)
     CHECK(spy_last.pitch_rate_raw == 32767 && spy_last.yaw_rate_raw == -32767);
     CHECK(spy_last.pitch_raw == -MODE_TILT_LIMIT_RAW && spy_last.enc_left_raw == -2147483647);
     CHECK(fw.proto.incomplete_sets == 1u); /* set 1 was dropped when set 2 began */
-    expect_reported(PROTO_REJ_OUT_OF_RANGE, 16u);
+    expect_reported(PROTO_REJ_OUT_OF_RANGE, 15u);
 }
 
 static void test_mismatched_counters_never_step(void)
@@ -779,11 +779,32 @@ static void test_telemetry_carries_s_in_2e_minus_16_nms(void)
 static void test_crc8_check_values(void)
 {
     static const uint8_t digits[9] = {'1', '2', '3', '4', '5', '6', '7', '8', '9'};
-    /* AUTOSAR Crc_CalculateCRC8 (init 0xFF, final XOR 0xFF) check value 0x4B;
-     * the bare register (init 0x00, no XOR) gives 0x37. */
+    /* AUTOSAR Crc_CalculateCRC8H2F (init 0xFF, final XOR 0xFF) check value 0xDF;
+     * the bare register (init 0x00, no XOR) gives 0x3E. */
     uint8_t autosar = (uint8_t)(proto_crc8_update(0xFFu, digits, 9u) ^ 0xFFu);
-    CHECK(autosar == 0x4Bu);
-    CHECK(proto_crc8_update(0x00u, digits, 9u) == 0x37u);
+    CHECK(autosar == 0xDFu);
+    CHECK(proto_crc8_update(0x00u, digits, 9u) == 0x3Eu);
+}
+
+static void test_identity_at_boot_and_on_request(void)
+{
+    const can_frame_t *f_p;
+    struct twmr_fw_identity_t m;
+    reset_all();
+    cmd_counter = 0u;
+    fw_on_boot(&fw, &out);
+    CHECK(out.count == 1u);
+    f_p = find_out(TWMR_FW_IDENTITY_FRAME_ID);
+    CHECK(f_p != NULL && e2e_ok(f_p, TWMR_FW_IDENTITY_E2E_DATA_ID));
+    twmr_fw_identity_unpack(&m, f_p->data, 8u);
+    CHECK(m.protocol_version == TWMR_PROTOCOL_VERSION && m.design_hash == spy_cfg.design_tag);
+    send_command(MODE_REQ_IDENTIFY);
+    CHECK(out.count == 1u && find_out(TWMR_FW_IDENTITY_FRAME_ID) != NULL);
+    CHECK((find_out(TWMR_FW_IDENTITY_FRAME_ID)->data[1] & 0x0Fu) == 1u); /* its own alive counter */
+    CHECK(fw.mode.mode == FW_MODE_IDLE);                                  /* no mode change */
+    start_running();
+    send_command(MODE_REQ_IDENTIFY);
+    CHECK(out.count == 1u && fw.mode.mode == FW_MODE_RUN);
 }
 
 /* ------------------------------------------------------------ SimClock (lockstep HIL) */
@@ -969,6 +990,7 @@ static const test_case TESTS[] = {
     {"every_emitted_frame_passes_its_e2e_check", test_every_emitted_frame_passes_its_e2e_check},
     {"telemetry_carries_s_in_2e_minus_16_nms", test_telemetry_carries_s_in_2e_minus_16_nms},
     {"crc8_check_values", test_crc8_check_values},
+    {"identity_at_boot_and_on_request", test_identity_at_boot_and_on_request},
     {"sim_clock_is_wrong_id_unless_the_clock_is_can", test_sim_clock_is_wrong_id_unless_the_clock_is_can},
     {"sim_clock_drives_the_watchdog", test_sim_clock_drives_the_watchdog},
     {"sim_clock_runs_every_period_it_reports", test_sim_clock_runs_every_period_it_reports},

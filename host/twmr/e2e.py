@@ -1,16 +1,23 @@
-"""End-to-end protection of CAN frames: CRC8 (SAE J1850), AUTOSAR E2E profile 11 protect/check, alive counters.
+"""End-to-end protection of CAN frames: CRC-8H2F, the E2E protect/check of our profile, alive counters with a window.
 
-The variant (docs/protocol.md, "E2E protection") is AUTOSAR E2E profile 11 with
-``DataIDMode = BOTH`` on a classic 8-byte CAN frame:
+The variant (docs/protocol.md, "E2E protection") is the frame layout of AUTOSAR
+E2E profile 11 with ``DataIDMode = BOTH`` on a classic 8-byte CAN frame, with
+the CRC polynomial of profile 2 (CRC-8H2F) and a profile-4-style counter window:
 
 * byte 0 is the CRC, the low nibble of byte 1 the alive counter (0..14; 15 is
   invalid and never sent), every other bit is payload;
-* ``crc = CRC8(data_id & 0xFF, data_id >> 8, byte 1, ..., byte 7)`` with the
-  SAE J1850 polynomial 0x1D, MSB first, the register starting at 0x00 and no
-  final XOR. In AUTOSAR terms: ``Crc_CalculateCRC8`` chained with start value
-  0xFF and ``IsFirstCall = FALSE`` (which un-XORs the start value to 0x00),
-  the final result XORed with 0xFF. The data ID travels in no frame: it only
-  seeds the CRC, so a frame sent under the wrong identity fails the check.
+* ``crc = CRC8H2F(data_id & 0xFF, data_id >> 8, byte 1, ..., byte 7)`` with the
+  polynomial 0x2F (x^8+x^5+x^3+x^2+x+1, AUTOSAR's CRC-8H2F), MSB first, the
+  register starting at 0x00 and no final XOR. In AUTOSAR terms:
+  ``Crc_CalculateCRC8H2F`` chained with start value 0xFF and
+  ``IsFirstCall = FALSE`` (which un-XORs the start value to 0x00), the final
+  result XORed with 0xFF. The data ID travels in no frame: it only seeds the
+  CRC, so a frame sent under the wrong identity fails the check. Over our 72
+  CRC-covered bits (data ID + bytes 1..7) plus the 8 CRC bits the code has
+  Hamming distance 4: every 1-, 2- and 3-bit error is detected
+  (tests/test_crc_exhaustive.py; J1850's 0x1D had distance 3 here);
+* the receiver accepts a counter up to ``MAX_DELTA_COUNTER`` ahead of the last
+  one (``check_counter``): one lost frame costs no further frame.
 
 Everything here is a pure function on ints and bytes; the stateful parts
 (the last counter seen per message) live with the caller.
@@ -20,8 +27,8 @@ from __future__ import annotations
 
 import enum
 
-#: The SAE J1850 CRC8 generator polynomial x^8 + x^4 + x^3 + x^2 + 1, without the x^8 term.
-CRC8_J1850_POLY = 0x1D
+#: The CRC-8H2F generator polynomial x^8 + x^5 + x^3 + x^2 + x + 1 (AUTOSAR E2E profile 2), without x^8.
+CRC8H2F_POLY = 0x2F
 #: Alive counters run 0, 1, ..., 14, 0, ... (E2E profiles 1 and 11); 15 is not a valid counter.
 COUNTER_MODULUS = 15
 COUNTER_INVALID = 0xF
@@ -39,19 +46,19 @@ def _make_table(poly: int) -> tuple[int, ...]:
 
 
 #: ``CRC8_TABLE[r]`` is the register after shifting the byte ``r`` through the polynomial (MSB first).
-CRC8_TABLE = _make_table(CRC8_J1850_POLY)
+CRC8_TABLE = _make_table(CRC8H2F_POLY)
 
 
 def crc8_update(reg: int, data: bytes | bytearray | memoryview) -> int:
-    """Feed ``data`` through the J1850 CRC register ``reg`` (no init, no final XOR) and return the new register."""
+    """Feed ``data`` through the CRC-8H2F register ``reg`` (no init, no final XOR) and return the new register."""
     table = CRC8_TABLE
     for byte in data:
         reg = table[reg ^ byte]
     return reg
 
 
-def crc8_j1850(data: bytes | bytearray | memoryview) -> int:
-    """The AUTOSAR ``Crc_CalculateCRC8`` (SAE J1850: init 0xFF, final XOR 0xFF); ``b"123456789"`` gives 0x4B."""
+def crc8h2f(data: bytes | bytearray | memoryview) -> int:
+    """The AUTOSAR ``Crc_CalculateCRC8H2F`` (init 0xFF, final XOR 0xFF); ``b"123456789"`` gives 0xDF."""
     return crc8_update(0xFF, data) ^ 0xFF
 
 

@@ -256,5 +256,6 @@ def decoder_seeds(codec: proto_mod.TwmrProtocol | None = None) -> dict[str, byte
         "fw_telemetry": c.encode_telemetry(5, 3, -70000, 80000),
         "fw_rejects": c.encode_rejects(6, (1, 2, 3, 4, 5, 6)),
         "sim_clock": c.encode_clock(7, 123456),
+        "fw_identity": c.encode_identity(8, c.version, 0xF6FF5BC0),
         "short": b"\x01\x02\x03",
     }

@@ -56,6 +56,7 @@ class _Tx:
     status: bool = False
     telemetry: tuple[int, int, int] | None = None  # sensor counter, s1, s2
     rejects: bool = False
+    identity: bool = False
 
 
 @dataclass
@@ -126,7 +127,7 @@ class FirmwareModel:
         self.twin.reset()
         self.steps_done = 0
         self.saturation_count = 0
-        self.tx_counter = [0, 0, 0, 0]  # torque, status, telemetry, rejects
+        self.tx_counter = [0, 0, 0, 0, 0]  # torque, status, telemetry, rejects, identity
         self.ticks_since_heartbeat = 0
         self.rejects_reported = 0
         self.controller_steps = 0
@@ -160,7 +161,7 @@ class FirmwareModel:
         if rx == 0:
             request = data[1] >> 4
             pos, head = _s32(data, 2), _s16(data, 6)
-            if request > 3 or pos == _INT32_MIN or head == _INT16_MIN:
+            if request > proto_mod.ModeRequest.IDENTIFY or pos == _INT32_MIN or head == _INT16_MIN:
                 return self._reject(OUT_OF_RANGE)
             self.position_ref_raw, self.heading_ref_raw = pos, head
             self._request = request
@@ -262,6 +263,10 @@ class FirmwareModel:
             out.append((proto_mod.FW_REJECTS_ID, self.codec.encode_rejects(c[3], tuple(self.rejects))))
             c[3] = (c[3] + 1) % e2e.COUNTER_MODULUS
             self.rejects_reported = sum(self.rejects)
+        if tx.identity:
+            data = self.codec.encode_identity(c[4], self.codec.version, self.cfg.design_tag)
+            out.append((proto_mod.FW_IDENTITY_ID, data))
+            c[4] = (c[4] + 1) % e2e.COUNTER_MODULUS
         return out
 
     def _control_step(self, set_counter: int, tx: _Tx) -> None:
@@ -294,6 +299,7 @@ class FirmwareModel:
             tx.rejects = sum(self.rejects) != self.rejects_reported
         elif v.kind == "command":
             req = self._request
+            tx.identity = req == proto_mod.ModeRequest.IDENTIFY
             if req == proto_mod.ModeRequest.ENABLE and self.mode == proto_mod.Mode.IDLE:
                 self.mode, self.missed_periods, self.stepped = proto_mod.Mode.RUN, 0, False
                 self.twin.reset()
@@ -309,6 +315,11 @@ class FirmwareModel:
             self.clock_frames += 1
             for _ in range(self._ticks):
                 self._tick_into(tx)
+        return self._flush(tx)
+
+    def on_boot(self) -> list[Frame]:
+        """``fw_on_boot``: the FwIdentity a port sends once it can."""
+        tx = _Tx(identity=True)
         return self._flush(tx)
 
     def on_tick(self) -> list[Frame]:

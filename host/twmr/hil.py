@@ -36,7 +36,7 @@ from typing import Literal
 
 import numpy as np
 
-from . import e2e
+from . import e2e, identity
 from . import protocol as proto_mod
 from .designfile import DesignFile, load_design
 from .errors import HilError, ProtocolError, UsageError
@@ -434,6 +434,8 @@ def run_hil(
         with _session(transport, channel, firmware, tick_us, "can" if sim_clock else None) as (bus, fw):
             r = _Runner(bus, fw, fx, timeout_s)
             pos_raw, head_raw = _refs_raw(scen, 0.0)
+            r.command(proto_mod.ModeRequest.IDENTIFY, pos_raw, head_raw)  # another protocol or design: HilError
+            identity.expect(lambda deadline: r.receive(deadline, -1), fx.design.sha256())
             r.command(proto_mod.ModeRequest.ENABLE, pos_raw, head_raw)
             r.wait_mode(proto_mod.Mode.RUN, timeout_s=max(2.0, 5 * timeout_s))
             r.twin.reset()

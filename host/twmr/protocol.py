@@ -46,6 +46,8 @@ FW_TELEMETRY_ID = 0x106
 FW_REJECTS_ID = 0x107
 #: The simulator's clock (lockstep HIL only): a firmware started with ``--clock can`` ticks on it.
 SIM_CLOCK_ID = 0x108
+#: The firmware's identity (protocol version, design hash): at boot and on ModeRequest IDENTIFY.
+FW_IDENTITY_ID = 0x109
 #: The 11-bit block reserved for the robot: ``id & ID_BLOCK_MASK == ID_BLOCK_BASE`` (the firmware's filter).
 ID_BLOCK_BASE = 0x100
 ID_BLOCK_MASK = 0x7F0
@@ -69,6 +71,7 @@ class ModeRequest(enum.IntEnum):
     ENABLE = 1
     DISABLE = 2
     CLEAR_FAULT = 3
+    IDENTIFY = 4  #: the firmware answers with FwIdentity; no mode change
 
 
 class Mode(enum.IntEnum):
@@ -164,7 +167,25 @@ class ClockFrame(NamedTuple):
     tick: int
 
 
-Frame = CommandFrame | TorqueFrame | ImuFrame | WheelFrame | StatusFrame | TelemetryFrame | RejectsFrame | ClockFrame
+class IdentityFrame(NamedTuple):
+    """FwIdentity, decoded: the firmware's protocol version and the first 32 bits of its design's SHA-256."""
+
+    counter: int
+    protocol_version: int
+    design_hash: int
+
+
+Frame = (
+    IdentityFrame
+    | CommandFrame
+    | TorqueFrame
+    | ImuFrame
+    | WheelFrame
+    | StatusFrame
+    | TelemetryFrame
+    | RejectsFrame
+    | ClockFrame
+)
 
 # The layout the fast path assumes, per message: (signal, start bit, length, signed), little endian.
 # Bytes 0 (Crc) and the low nibble of byte 1 (Counter) are common to every message.
@@ -196,6 +217,7 @@ _LAYOUTS: dict[str, tuple[tuple[str, int, int, bool], ...]] = {
         ("OutOfRange", 56, 8, False),
     ),
     "SimClock": (("Tick", 16, 32, False),),
+    "FwIdentity": (("ProtocolVersion", 16, 8, False), ("DesignHash", 24, 32, False)),
 }
 _IDS = {
     "HostCommand": HOST_COMMAND_ID,
@@ -207,6 +229,7 @@ _IDS = {
     "FwTelemetry": FW_TELEMETRY_ID,
     "FwRejects": FW_REJECTS_ID,
     "SimClock": SIM_CLOCK_ID,
+    "FwIdentity": FW_IDENTITY_ID,
 }
 _NAMES = {v: k for k, v in _IDS.items()}
 
@@ -217,6 +240,8 @@ _S_TORQUE = struct.Struct("<BBhhH")
 _S_STATUS = struct.Struct("<BBBHHB")
 _S_REJECTS = struct.Struct("<BB6B")
 _S_CLOCK = struct.Struct("<BBIH")
+_S_IDENTITY = struct.Struct("<BBBIB")
+_VERSION_RE = re.compile(r"twmr-(\d+)")
 _CRC_TABLE = e2e.CRC8_TABLE
 
 
@@ -261,6 +286,7 @@ class TwmrProtocol:
         self._seed_telem = seeds["FwTelemetry"]
         self._seed_rejects = seeds["FwRejects"]
         self._seed_clock = seeds["SimClock"]
+        self._seed_identity = seeds["FwIdentity"]
         self._seed_by_id = {_IDS[name]: seed for name, seed in seeds.items()}
 
     # ------------------------------------------------------------------ loading ----
@@ -290,6 +316,11 @@ class TwmrProtocol:
         for name, frame_id in _IDS.items():
             if frame_id & ID_BLOCK_MASK != ID_BLOCK_BASE:
                 raise ProtocolError(f"{name} 0x{frame_id:03X} is outside the robot's ID block")
+        m = _VERSION_RE.fullmatch(db.version or "")
+        if m is None:
+            raise ProtocolError(f"DBC VERSION {db.version!r} is not 'twmr-N' (the protocol version)")
+        #: The protocol version (DBC ``VERSION "twmr-N"``): bumped on every change of the wire contract.
+        self.version = int(m.group(1))
 
     # ------------------------------------------------------------- host -> fw ----
     def encode_sensors(
@@ -358,8 +389,8 @@ class TwmrProtocol:
     ) -> bytes:
         """The HostCommand payload: a mode request (ModeRequest) and the setpoints in raw units."""
         _check_counter(counter)
-        if not 0 <= mode_request <= 3:
-            raise _range_error("mode_request", mode_request, 0, 3)
+        if not 0 <= mode_request <= ModeRequest.IDENTIFY:
+            raise _range_error("mode_request", mode_request, 0, int(ModeRequest.IDENTIFY))
         if not -INT32_MAX <= position_ref_raw <= INT32_MAX:
             raise _range_error("position_ref_raw", position_ref_raw, -INT32_MAX, INT32_MAX)
         if not -INT16_MAX <= heading_ref_raw <= INT16_MAX:
@@ -423,6 +454,13 @@ class TwmrProtocol:
         data[0] = _crc(self._seed_rejects, data)
         return bytes(data)
 
+    def encode_identity(self, counter: int, protocol_version: int, design_hash: int) -> bytes:
+        """The FwIdentity payload: protocol version (uint8) and the design hash prefix (uint32), byte 7 zero."""
+        _check_counter(counter)
+        data = bytearray(_S_IDENTITY.pack(0, counter, protocol_version & 0xFF, design_hash & 0xFFFFFFFF, 0))
+        data[0] = _crc(self._seed_identity, data)
+        return bytes(data)
+
     # ---------------------------------------------------------------- decoding ----
     def _checked(self, arbitration_id: int, seed: int, data: bytes | bytearray) -> None:
         if len(data) != FRAME_LEN:
@@ -470,8 +508,8 @@ class TwmrProtocol:
         """Check and decode a HostCommand payload (range-checked like the firmware)."""
         self._checked(HOST_COMMAND_ID, self._seed_cmd, data)
         _, b1, pos, heading = _S_CMD.unpack(data)
-        if b1 >> 4 > 3:
-            raise _range_error("HostCommand.ModeRequest", b1 >> 4, 0, 3)
+        if b1 >> 4 > ModeRequest.IDENTIFY:
+            raise _range_error("HostCommand.ModeRequest", b1 >> 4, 0, int(ModeRequest.IDENTIFY))
         if pos == -INT32_MAX - 1:
             raise _range_error("HostCommand.PositionRef", pos, -INT32_MAX, INT32_MAX)
         if heading == -INT16_MAX - 1:
@@ -505,6 +543,12 @@ class TwmrProtocol:
         _, b1, tick, _ = _S_CLOCK.unpack(data)
         return ClockFrame(b1 & 0xF, tick)
 
+    def decode_identity(self, data: bytes | bytearray) -> IdentityFrame:
+        """Check and decode a FwIdentity payload."""
+        self._checked(FW_IDENTITY_ID, self._seed_identity, data)
+        _, b1, version, design_hash, _ = _S_IDENTITY.unpack(data)
+        return IdentityFrame(b1 & 0xF, version, design_hash)
+
     def decode(self, arbitration_id: int, data: bytes | bytearray) -> Frame:
         """Check and decode any message of the DBC by its ID; an unknown ID raises ``ProtocolError``."""
         if arbitration_id == TORQUE_COMMAND_ID:
@@ -523,6 +567,8 @@ class TwmrProtocol:
             return self.decode_wheel(arbitration_id, data)
         if arbitration_id == SIM_CLOCK_ID:
             return self.decode_clock(data)
+        if arbitration_id == FW_IDENTITY_ID:
+            return self.decode_identity(data)
         raise ProtocolError(f"frame ID 0x{arbitration_id:X} is not in the DBC ({DBC_PATH.name})")
 
     # ------------------------------------------------- cantools (reference) path ----
@@ -626,8 +672,11 @@ def _e2e_header(proto: TwmrProtocol) -> str:
         "#ifndef TWMR_E2E_H",
         "#define TWMR_E2E_H",
         "",
-        "/* AUTOSAR E2E profile 11, DataIDMode BOTH: the 16-bit data ID of each message",
-        " * (DBC attribute E2EDataID) seeds its CRC8 and is never transmitted. */",
+        f"/* The protocol version (DBC VERSION twmr-{proto.version}): FwIdentity.ProtocolVersion. */",
+        f"#define TWMR_PROTOCOL_VERSION ({proto.version}u)",
+        "",
+        "/* The frame layout of AUTOSAR E2E profile 11, DataIDMode BOTH: the 16-bit data ID of each",
+        " * message (DBC attribute E2EDataID) seeds its CRC and is never transmitted. */",
     ]
     for name, msg in proto.messages.items():
         macro = re.sub(r"(?<!^)(?=[A-Z])", "_", name).upper()
@@ -642,6 +691,17 @@ def _e2e_header(proto: TwmrProtocol) -> str:
         "",
         "/* Alive counters count 0..14 and wrap; 15 is invalid. */",
         f"#define TWMR_E2E_COUNTER_MODULUS ({e2e.COUNTER_MODULUS}u)",
+        "",
+        "/* CRC-8H2F (AUTOSAR E2E profile 2's polynomial), MSB first: the register after shifting",
+        " * byte r through it is TWMR_E2E_CRC8_TABLE[r] (twmr.e2e.CRC8_TABLE). */",
+        f"#define TWMR_E2E_CRC8_POLY (0x{e2e.CRC8H2F_POLY:02X}u)",
+        "#define TWMR_E2E_CRC8_TABLE_INIT \\",
+        "    { \\",
+        *(
+            "        " + ", ".join(f"0x{v:02X}u" for v in e2e.CRC8_TABLE[i : i + 8]) + (", \\" if i < 248 else " \\")
+            for i in range(0, 256, 8)
+        ),
+        "    }",
         "",
         "#endif /* TWMR_E2E_H */",
         "",

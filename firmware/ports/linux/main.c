@@ -389,6 +389,11 @@ int main(int argc, char **argv)
 
     printf("ready\n");
     fflush(stdout);
+    {
+        fw_out_frames boot; /* FwIdentity: the host refuses another protocol version or design */
+        fw_on_boot(&fw, &boot);
+        port_send_all(&fw, can_fd, &boot, &stats);
+    }
     if (opt.clock == PORT_CLOCK_CAN) {
         fprintf(stderr, "twmr-fw-linux: on %s, clock can (timeout %ld ms), ids 0x%03X/0x%03X\n", opt.channel,
                 opt.clock_timeout_ms, (unsigned)TWMR_ID_BLOCK_BASE, (unsigned)TWMR_ID_BLOCK_MASK);

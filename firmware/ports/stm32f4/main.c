@@ -101,6 +101,11 @@ int main(void) {
         (uint8_t)bxcan_init(rx_filters, sizeof rx_filters / sizeof rx_filters[0]);
     (void)twmr_build_id.magic[0]; /* keep the build ID referenced (it is also KEEP in the linker script) */
     iwdg_start();
+    {
+        fw_out_frames boot; /* FwIdentity: the host refuses another protocol version or design */
+        fw_on_boot(&fw, &boot);
+        send_all(&boot);
+    }
 
     uint32_t ticks_done = timebase_ticks();
     for (;;) {
