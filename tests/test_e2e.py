@@ -112,13 +112,44 @@ def test_counter_sequence_wraps_like_the_oracle():
         (3, 4, e2e.CounterStatus.OK),
         (14, 0, e2e.CounterStatus.OK),
         (4, 4, e2e.CounterStatus.REPEATED),
-        (3, 5, e2e.CounterStatus.SKIPPED),
-        (14, 1, e2e.CounterStatus.SKIPPED),
-        (0, 14, e2e.CounterStatus.SKIPPED),  # one behind is a gap of 14, not a repeat
+        (3, 5, e2e.CounterStatus.OKSOMELOST),  # one frame lost
+        (3, 7, e2e.CounterStatus.OKSOMELOST),  # three lost: delta 4 = MAX_DELTA_COUNTER
+        (3, 8, e2e.CounterStatus.WRONGSEQUENCE),
+        (14, 1, e2e.CounterStatus.OKSOMELOST),
+        (12, 2, e2e.CounterStatus.WRONGSEQUENCE),
+        (0, 14, e2e.CounterStatus.WRONGSEQUENCE),  # one behind is a jump of 14, not a repeat
     ],
 )
-def test_check_counter_accepts_only_the_successor(last: int | None, received: int, status: e2e.CounterStatus):
+def test_check_counter_is_the_profile_window(last: int | None, received: int, status: e2e.CounterStatus):
     assert e2e.check_counter(last, received) is status
+    assert status.accepted == (
+        status in (e2e.CounterStatus.OK, e2e.CounterStatus.OKSOMELOST, e2e.CounterStatus.INITIAL)
+    )
+
+
+@given(counters, counters, st.integers(1, 14))
+def test_the_window_accepts_exactly_deltas_1_to_max(last: int, received: int, max_delta: int):
+    delta = e2e.counter_delta(last, received)
+    assert e2e.check_counter(last, received, max_delta).accepted == (1 <= delta <= max_delta)
+
+
+def test_the_protocol_1_name_is_an_alias():
+    assert e2e.CounterStatus.SKIPPED is e2e.CounterStatus.WRONGSEQUENCE
+    assert e2e.CounterStatus.WRONGSEQUENCE.value == "skipped"  # FwRejects.SkippedCounter, the reject class
+
+
+def test_max_delta_counter_is_one_less_than_the_watchdog_and_generated_for_the_c():
+    """Drift test: the one value, in the C header, and the rule that sets it (docs/faults.md)."""
+    from twmr import protocol
+    from twmr.fwmodel import WATCHDOG_PERIODS
+
+    mode_h = (protocol.DBC_PATH.parents[1] / "core" / "mode.h").read_text()
+    assert f"#define MODE_WATCHDOG_PERIODS ({WATCHDOG_PERIODS}u)" in mode_h
+    assert e2e.MAX_DELTA_COUNTER == WATCHDOG_PERIODS
+    header = protocol.generate_c_sources()[protocol.C_E2E_HEADER_NAME].decode()
+    assert f"#define TWMR_E2E_MAX_DELTA_COUNTER ({e2e.MAX_DELTA_COUNTER}u)" in header
+    committed = (protocol.DBC_PATH.parents[1] / "generated" / protocol.C_E2E_HEADER_NAME).read_text()
+    assert committed == header
 
 
 @given(counters, counters)

@@ -67,13 +67,21 @@ def test_a_lost_burst_latches_watchdog_fault_in_exactly_n_periods_with_zero_torq
 
 
 def test_an_isolated_loss_is_ridden_through_holding_the_torque():
-    res, f = _run("burst=10ms@0.5s")  # 2 sets lost + 1 whose counters skip: 3 missed periods < N = 4
+    res, f = _run("burst=10ms@0.5s")  # 2 sets lost; the next set's counters jump by 3, inside the window
     assert f["fault_code"] is None and f["balance_held"]
     k = round(0.5 / TS)
     held = res.u[k - 1]
-    assert np.all(res.u[k : k + 3] == held), "hold the last torque while no set arrives"
-    assert not np.all(res.u[k + 3] == held)
-    assert f["fw_rejects"]["skipped_counter"] == 3
+    assert np.all(res.u[k : k + 2] == held), "hold the last torque while no set arrives"
+    assert not np.all(res.u[k + 2] == held), "the first set after the loss is taken: it costs no further set"
+    assert f["fw_rejects"]["skipped_counter"] == 0
+
+
+def test_n_minus_one_lost_sets_are_ridden_through_and_n_latch():
+    """MaxDeltaCounter = N: the counter never costs a set the watchdog would have tolerated."""
+    _res, f = _run(f"burst={(WATCHDOG_PERIODS - 1) * TS * 1e3:g}ms@0.5s")
+    assert f["fault_code"] is None and f["balance_held"] and f["fw_rejects"]["skipped_counter"] == 0
+    _res, f = _run(f"burst={WATCHDOG_PERIODS * TS * 1e3:g}ms@0.5s")
+    assert f["fault_code"] == "WATCHDOG" and f["time_to_fault_s"] == pytest.approx(WATCHDOG_PERIODS * TS)
 
 
 def test_only_an_explicit_clear_leaves_fault(tmp_path: Path):
@@ -176,3 +184,12 @@ def test_the_quick_campaign_meets_the_requirements(tmp_path: Path):
     assert rows["drop=0"]["balance_held"] and rows["restart@0.5s+20ms"]["restart_detected"]
     # A babbler that wins every arbitration for 30 ms (6 periods) holds the sets back: WATCHDOG.
     assert rows["flood=8000/s@0.5s-0.53s:0x000"]["fault"] == "WATCHDOG"
+    # The actuator side (torque frames lost or corrupted on their way to the host), once the injector acts on
+    # the firmware's frames (run_matrix skips these rows, with the reason, while the parser refuses them):
+    # held for up to 2 N periods, never a FAULT, corrupted ones rejected by the host.
+    for spec in ("drop[torque]=0.02", "corrupt[torque]=0.05:2bits"):
+        if spec in rows:
+            assert rows[spec]["balance_held"] and rows[spec]["fault"] is None, spec
+            assert rows[spec]["actuator_held_periods"] > 0, spec
+    if "burst[torque]=50ms@0.5s" in rows:
+        assert rows["burst[torque]=50ms@0.5s"]["actuator_zeroed"] == 1  # 10 periods > 2 N: the driver zeroes

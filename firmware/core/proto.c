@@ -41,6 +41,11 @@ uint8_t proto_next_counter(uint8_t counter)
     return (uint8_t)((counter + 1u) % TWMR_E2E_COUNTER_MODULUS);
 }
 
+uint8_t proto_counter_delta(uint8_t last, uint8_t received)
+{
+    return (uint8_t)((received + TWMR_E2E_COUNTER_MODULUS - last) % TWMR_E2E_COUNTER_MODULUS);
+}
+
 void proto_init(proto_state *st_p)
 {
     unsigned i;
@@ -52,6 +57,7 @@ void proto_init(proto_state *st_p)
         st_p->rejects[i] = 0u;
     }
     st_p->incomplete_sets = 0u;
+    st_p->lost_frames = 0u;
     st_p->pending_mask = 0u;
     st_p->pending_counter = 0u;
     st_p->pending.pitch_raw = 0;
@@ -229,18 +235,21 @@ proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_
     if (counter == PROTO_COUNTER_INVALID || frame_p->data[0] != proto_e2e_crc(data_id, frame_p->data)) {
         return proto_reject(st_p, PROTO_REJ_BAD_CRC);
     }
-    /* 4. alive counter: only the exact successor passes. A repeat keeps the
-     * reference (the replayed frame is old news); a gap moves it, so the
-     * sequence resynchronises on the next frame instead of rejecting forever. */
+    /* 4. alive counter, the receive window of E2E profiles 4-7 (twmr.e2e.check_counter):
+     * delta 1 OK, 2..TWMR_E2E_MAX_DELTA_COUNTER OKSOMELOST (accepted, delta - 1
+     * frames counted as lost), 0 REPEATED (rejected, the reference stays: the
+     * replayed frame is old news), else WRONGSEQUENCE (rejected, the reference
+     * moves, so the sequence resynchronises on the next frame). */
     if (st_p->seen[rx]) {
-        uint8_t expected = proto_next_counter(st_p->last_counter[rx]);
-        if (counter == st_p->last_counter[rx]) {
+        uint8_t delta = proto_counter_delta(st_p->last_counter[rx], counter);
+        if (delta == 0u) {
             return proto_reject(st_p, PROTO_REJ_REPEATED_COUNTER);
         }
-        if (counter != expected) {
+        if (delta > TWMR_E2E_MAX_DELTA_COUNTER) {
             st_p->last_counter[rx] = counter;
             return proto_reject(st_p, PROTO_REJ_SKIPPED_COUNTER);
         }
+        st_p->lost_frames += (uint32_t)(delta - 1u);
     }
     st_p->seen[rx] = true;
     st_p->last_counter[rx] = counter;

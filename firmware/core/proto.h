@@ -6,8 +6,9 @@
  *             proto_state.accept_clock is set: the lockstep simulator's clock);
  *   2. DLC:   exactly 8;
  *   3. E2E:   CRC-8H2F (profile 11 layout) under the message's data ID, counter != 15;
- *   4. alive counter: the successor of the last accepted counter of the same
- *             message (repeat: rejected; gap: rejected and resynchronised);
+ *   4. alive counter: at most TWMR_E2E_MAX_DELTA_COUNTER ahead of the last accepted
+ *             counter of the same message (a jump inside it is counted as lost frames;
+ *             repeat: rejected; a larger jump: rejected and resynchronised);
  *   5. range: every signal inside its DBC range (the generated *_is_in_range).
  * A frame failing a check is counted in its class and goes no further: the
  * controller only ever sees the input of a complete, valid sensor set.
@@ -84,6 +85,7 @@ typedef struct {
     uint8_t last_counter[PROTO_RX_MESSAGES]; /* the reference of the counter check */
     uint32_t rejects[PROTO_REJ_CLASSES];     /* frames rejected per class (wrapping) */
     uint32_t incomplete_sets;                /* partial sets dropped because a newer one began */
+    uint32_t lost_frames;                    /* frames skipped inside the counter window (OKSOMELOST) */
     uint8_t pending_mask;                    /* bit 0 Imu, 1 WheelLeft, 2 WheelRight */
     uint8_t pending_counter;                 /* alive counter of the set being assembled */
     oismc_input pending;                     /* sensor fields of that set */
@@ -109,5 +111,7 @@ uint8_t proto_e2e_crc(uint16_t data_id, const uint8_t data[CAN_FRAME_DATA_MAX]);
 void proto_e2e_protect(uint16_t data_id, uint8_t data[CAN_FRAME_DATA_MAX], uint8_t counter);
 /* 0, 1, ..., 14, 0, ... */
 uint8_t proto_next_counter(uint8_t counter);
+/* How far received is ahead of last modulo 15: 1 the successor, 0 a repeat. */
+uint8_t proto_counter_delta(uint8_t last, uint8_t received);
 
 #endif /* TWMR_PROTO_H */

@@ -19,7 +19,7 @@
  * The oracle (any violation is __builtin_trap(), which libFuzzer reports):
  *   - each frame's verdict equals an independent re-derivation of docs/protocol.md's rules
  *     (bitwise CRC-8H2F, own little-endian decoding, own counter reference): accepted <=> the
- *     CRC is right, the counter is exactly the next one (or the first), every value in range;
+ *     CRC is right, the counter 1..MaxDeltaCounter ahead (or the first), every value in range;
  *     a rejection is counted in exactly the class the rules name;
  *   - every emitted frame is a standard 8-byte firmware frame with a correct E2E CRC and
  *     counter, its message's counter advancing by exactly one;
@@ -139,7 +139,7 @@ static int oracle_verdict(oracle_state *o, const can_frame_t *f, bool clock_can)
         if (counter == o->last[rx]) {
             return PROTO_REJ_REPEATED_COUNTER;
         }
-        if (counter != (uint8_t)((o->last[rx] + 1u) % 15u)) {
+        if ((uint8_t)((counter + 15u - o->last[rx]) % 15u) > TWMR_E2E_MAX_DELTA_COUNTER) {
             o->last[rx] = counter;
             return PROTO_REJ_SKIPPED_COUNTER;
         }

@@ -25,6 +25,9 @@
 
 /* Alive counters count 0..14 and wrap; 15 is invalid. */
 #define TWMR_E2E_COUNTER_MODULUS (15u)
+/* The receive window (E2E MaxDeltaCounter): a counter 2..this ahead is accepted and
+ * counted as loss (OKSOMELOST); further ahead or behind is rejected (WRONGSEQUENCE). */
+#define TWMR_E2E_MAX_DELTA_COUNTER (4u)
 
 /* CRC-8H2F (AUTOSAR E2E profile 2's polynomial), MSB first: the register after shifting
  * byte r through it is TWMR_E2E_CRC8_TABLE[r] (twmr.e2e.CRC8_TABLE). */

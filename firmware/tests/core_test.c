@@ -415,30 +415,60 @@ static void test_skipped_counter_is_rejected_and_resynchronises(void)
     can_frame_t f;
     int ok;
     start_running();
-    f = imu(2u, 1, 2, 3); /* 1 expected */
+    f = imu(TWMR_E2E_MAX_DELTA_COUNTER + 1u, 1, 2, 3); /* 0 + 1 expected, one beyond the window */
     expect_rejected(&f, PROTO_REJ_SKIPPED_COUNTER, &ok);
     CHECK(ok);
-    f = wheel(0, 5u, 1, 2);
+    f = wheel(0, 8u, 1, 2);
     expect_rejected(&f, PROTO_REJ_SKIPPED_COUNTER, &ok);
     CHECK(ok);
-    f = wheel(1, 14u, 1, 2);
+    f = wheel(1, 14u, 1, 2); /* one behind: a jump of 14, not a repeat */
     expect_rejected(&f, PROTO_REJ_SKIPPED_COUNTER, &ok);
     CHECK(ok);
     CHECK(spy_steps == 1u);
+    CHECK(fw.proto.lost_frames == 0u);
     /* Each message resynchronised on the skipped counter: their successors pass. */
-    f = imu(3u, 1, 2, 3);
+    f = imu(TWMR_E2E_MAX_DELTA_COUNTER + 2u, 1, 2, 3); /* 6 */
     feed(&f);
-    f = wheel(0, 6u, 1, 2);
+    f = wheel(0, 9u, 1, 2);
     feed(&f);
     f = wheel(1, 0u, 1, 2);
     feed(&f);
     CHECK(rejects_sum() == 3u);
     CHECK(spy_steps == 1u); /* but the three counters differ: no set */
-    send_set(7u);           /* imu 3->7 skips again ... */
+    send_set(11u);          /* Imu 6 -> 11 and WheelRight 0 -> 11 jump beyond the window again ... */
     CHECK(spy_steps == 1u);
-    CHECK(fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER] == 5u); /* Imu and WheelRight skipped again */
-    send_set(8u); /* ... and now all three are in step */
+    CHECK(fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER] == 5u);
+    send_set(12u); /* ... and now all three are in step */
     CHECK(spy_steps == 2u);
+}
+
+static void test_counter_window_accepts_a_jump_up_to_max_delta_as_loss(void)
+{
+    start_running(); /* set 0 */
+    send_set(TWMR_E2E_MAX_DELTA_COUNTER); /* sets 1 .. MAX-1 lost on every message */
+    CHECK(spy_steps == 2u);
+    CHECK(rejects_sum() == 0u);
+    CHECK(fw.proto.lost_frames == 3u * (TWMR_E2E_MAX_DELTA_COUNTER - 1u));
+    send_set((uint8_t)(2u * TWMR_E2E_MAX_DELTA_COUNTER + 1u)); /* a jump of MAX + 1 (8 < 15): WRONGSEQUENCE */
+    CHECK(spy_steps == 2u);
+    CHECK(fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER] == 3u);
+    send_set((uint8_t)(2u * TWMR_E2E_MAX_DELTA_COUNTER + 2u)); /* resynchronised */
+    CHECK(spy_steps == 3u);
+}
+
+static void test_one_lost_frame_costs_one_set(void)
+{
+    can_frame_t f;
+    start_running();
+    f = imu(1u, 1, 1, 1);
+    feed(&f);
+    f = wheel(0, 1u, 1, 1);
+    feed(&f); /* WheelRight of set 1 lost */
+    send_set(2u); /* WheelRight 0 -> 2: inside the window, the set completes */
+    CHECK(spy_steps == 2u);
+    CHECK(rejects_sum() == 0u);
+    CHECK(fw.proto.lost_frames == 1u);
+    CHECK(fw.proto.incomplete_sets == 1u);
 }
 
 static void test_counter_wraps_from_14_to_0(void)
@@ -532,12 +562,14 @@ static void test_incomplete_set_is_dropped_and_counted(void)
     CHECK(spy_steps == 1u);
     f = wheel(0, 2u, 1, 1);
     feed(&f);
-    f = wheel(1, 2u, 1, 1); /* 0 -> 2: a skip for WheelRight, rejected */
+    f = wheel(1, 2u, 1, 1); /* 0 -> 2: inside the counter window, accepted */
     feed(&f);
-    CHECK(spy_steps == 1u);
-    CHECK(fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER] == 1u);
-    send_set(3u);
     CHECK(spy_steps == 2u);
+    CHECK(fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER] == 0u);
+    f = imu(3u, 1, 1, 1);
+    feed(&f); /* the wheels of set 3 lost */
+    send_set(4u);
+    CHECK(spy_steps == 3u);
     CHECK(status_of(find_out(TWMR_FW_STATUS_FRAME_ID)).incomplete_sets == 2u);
 }
 
@@ -915,13 +947,14 @@ static void test_sim_clock_must_advance(void)
     clock_counter = proto_next_counter(clock_counter);
     expect_rejected(&f, PROTO_REJ_OUT_OF_RANGE, &ok);
     CHECK(ok);
-    f = sim_clock(proto_next_counter(clock_counter), 2u); /* a skipped counter */
+    /* a counter one beyond the window (clock_counter is the expected one) */
+    f = sim_clock((uint8_t)((clock_counter + TWMR_E2E_MAX_DELTA_COUNTER) % TWMR_E2E_COUNTER_MODULUS), 2u);
     expect_rejected(&f, PROTO_REJ_SKIPPED_COUNTER, &ok);
     CHECK(ok);
     expect_rejected(&f, PROTO_REJ_REPEATED_COUNTER, &ok); /* and its replay */
     CHECK(ok);
     CHECK(fw.mode.mode == FW_MODE_RUN && fw.proto.clock_tick == 1u);
-    clock_counter = proto_next_counter(proto_next_counter(clock_counter));
+    clock_counter = (uint8_t)((clock_counter + TWMR_E2E_MAX_DELTA_COUNTER + 1u) % TWMR_E2E_COUNTER_MODULUS);
     send_set(1u);
     clock_at(2u); /* in sequence again: one period, which had a set */
     CHECK(fw.mode.mode == FW_MODE_RUN && fw.proto.clock_tick == 2u && fw.mode.missed_periods == 0u);
@@ -974,6 +1007,8 @@ static const test_case TESTS[] = {
     {"counter_15_is_rejected_as_bad_e2e", test_counter_15_is_rejected_as_bad_e2e},
     {"repeated_counter_is_rejected", test_repeated_counter_is_rejected},
     {"skipped_counter_is_rejected_and_resynchronises", test_skipped_counter_is_rejected_and_resynchronises},
+    {"counter_window_accepts_a_jump_up_to_max_delta_as_loss", test_counter_window_accepts_a_jump_up_to_max_delta_as_loss},
+    {"one_lost_frame_costs_one_set", test_one_lost_frame_costs_one_set},
     {"counter_wraps_from_14_to_0", test_counter_wraps_from_14_to_0},
     {"out_of_range_is_rejected", test_out_of_range_is_rejected},
     {"mismatched_counters_never_step", test_mismatched_counters_never_step},

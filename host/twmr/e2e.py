@@ -111,12 +111,30 @@ def check(data_id: int, frame: bytes | bytearray | memoryview) -> bool:
 
 
 class CounterStatus(enum.Enum):
-    """Outcome of comparing a received alive counter with the last one accepted for the same message."""
+    """Outcome of comparing a received alive counter with the last one accepted for the same message.
+
+    The states of AUTOSAR E2E profiles 4-7 (``E2E_P0xCheckStatusType``), plus INITIAL for the first frame.
+    """
 
     OK = "ok"  #: exactly the successor of the last counter
+    OKSOMELOST = "oksomelost"  #: 2..MAX_DELTA_COUNTER ahead: accepted, the frames in between were lost
     INITIAL = "initial"  #: no counter was accepted before: any valid counter starts the sequence
-    REPEATED = "repeated"  #: same counter as last time (a replayed or duplicated frame)
-    SKIPPED = "skipped"  #: one or more frames were lost in between (or the sender restarted)
+    REPEATED = "repeated"  #: same counter as last time (a replayed or duplicated frame): rejected
+    WRONGSEQUENCE = "skipped"  #: more than MAX_DELTA_COUNTER ahead (or behind): rejected, the reference moves
+    SKIPPED = "skipped"  #: the protocol-1 name of WRONGSEQUENCE (FwRejects.SkippedCounter), an alias
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the receiver takes the frame (OK, OKSOMELOST, INITIAL)."""
+        return self in (CounterStatus.OK, CounterStatus.OKSOMELOST, CounterStatus.INITIAL)
+
+
+#: The largest counter jump accepted (E2E ``MaxDeltaCounter``): the watchdog's N = ``WATCHDOG_PERIODS`` = 4.
+#: The watchdog rides through N - 1 lost sets in a row; the frame after them has delta N and is taken, so
+#: the counter never costs a set the watchdog would have tolerated. A wider window gains nothing (N lost
+#: sets latch FAULT) and only widens what a stale frame can slip into (docs/faults.md, "The counter
+#: window"). Generated into twmr_e2e.h as TWMR_E2E_MAX_DELTA_COUNTER.
+MAX_DELTA_COUNTER = 4
 
 
 def counter_delta(last: int, received: int) -> int:
@@ -124,13 +142,15 @@ def counter_delta(last: int, received: int) -> int:
     return (received - last) % COUNTER_MODULUS
 
 
-def check_counter(last: int | None, received: int) -> CounterStatus:
+def check_counter(last: int | None, received: int, max_delta: int = MAX_DELTA_COUNTER) -> CounterStatus:
     """Classify ``received`` against ``last`` (None before the first accepted frame).
 
-    Only the exact successor is OK: a repeat or any gap is rejected. The
-    caller accepts the frame on OK/INITIAL and, on SKIPPED, takes ``received``
-    as the new reference (resynchronisation) while still rejecting the frame;
-    on REPEATED the reference stays.
+    The one rule of the firmware (proto.c), the model (fwmodel) and the host's
+    receivers: delta 1 is OK, 2..``max_delta`` OKSOMELOST (accepted; delta - 1
+    frames were lost), 0 REPEATED (rejected, the reference stays), anything
+    else WRONGSEQUENCE (rejected, and ``received`` becomes the reference, so
+    the sequence resynchronises on the next frame). The caller takes
+    ``received`` as the new reference on every status but REPEATED.
     """
     if not 0 <= received < COUNTER_MODULUS:
         raise ValueError(f"alive counter must be 0..{COUNTER_MODULUS - 1}, got {received!r}")
@@ -141,4 +161,6 @@ def check_counter(last: int | None, received: int) -> CounterStatus:
         return CounterStatus.OK
     if delta == 0:
         return CounterStatus.REPEATED
-    return CounterStatus.SKIPPED
+    if delta <= max_delta:
+        return CounterStatus.OKSOMELOST
+    return CounterStatus.WRONGSEQUENCE

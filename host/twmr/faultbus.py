@@ -622,12 +622,12 @@ class FaultBus(can.BusABC):
             mode = MASQ_MODES[self._masq_cycle[index] % len(MASQ_MODES)]
             self._masq_cycle[index] += 1
         payload = bytes(rng.getrandbits(8) for _ in range(7))
-        skip = rng.randrange(2, e2e.COUNTER_MODULUS)
+        skip = rng.randrange(e2e.MAX_DELTA_COUNTER + 1, e2e.COUNTER_MODULUS)  # beyond the receive window
         other = rng.choice([f for f in self._seeds if f != fid])
 
         def forge() -> bytes:
             # Built when it goes on the wire, against the receivers' reference at that moment, so that
-            # it is invalid by construction: a replayed counter, a counter that is not the successor,
+            # it is invalid by construction: a replayed counter, a counter beyond the receive window,
             # or the successor's counter under another message's data ID.
             ref = self._ref.get(fid)
             m = mode if ref is not None else "dataid"
@@ -711,8 +711,7 @@ class FaultBus(can.BusABC):
         c = data[1] & 0xF
         if c == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(seed, data[1:]):
             return False
-        ref = self._ref.get(msg.arbitration_id)
-        return ref is None or c == (ref + 1) % e2e.COUNTER_MODULUS
+        return e2e.check_counter(self._ref.get(msg.arbitration_id), c).accepted
 
     def _note_ref(self, msg: can.Message) -> None:
         """Track the receivers' counter reference: the counter of the last CRC-valid frame of each ID."""

@@ -102,6 +102,10 @@ class FaultReport:
     diverged_at_step: int | None = None
     balance_held: bool = False
     examples: list[dict[str, object]] = field(default_factory=list)
+    #: The actuator side: ``held_periods`` (periods without a new valid torque, the last one held),
+    #: ``zeroed`` (times the actuator's own timeout zeroed the torque), ``faulted`` (torque frames the
+    #: injector touched on their way to the host; 0 until the injector acts on the firmware's frames).
+    actuator: dict[str, int] = field(default_factory=lambda: {"held_periods": 0, "zeroed": 0, "faulted": 0})
 
     def to_dict(self) -> dict[str, object]:
         return dict(self.__dict__)
@@ -391,12 +395,16 @@ class _FaultedRun:
                 segs[-1] = (segs[-1][0], ul, ur)
             else:
                 segs.append((off, ul, ur))
+        act = self.report.actuator
+        if not self.changes and self.torque != (0.0, 0.0):
+            act["held_periods"] += 1
         self.changes.clear()
         limit_t = self.torque_t + ACTUATOR_TIMEOUT_PERIODS * ts
         if limit_t < t0 + ts and self.torque != (0.0, 0.0):
             off = max(limit_t - t0, 0.0)
             segs = [s for s in segs if s[0] < off - 1e-12] + [(off, 0.0, 0.0)]
             self.torque = (0.0, 0.0)
+            act["zeroed"] += 1
         return segs
 
     _held_at_start: tuple[float, float] = (0.0, 0.0)

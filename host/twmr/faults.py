@@ -65,6 +65,12 @@ FULL_MATRIX: tuple[tuple[str, str, str], ...] = (
     ("restart", "at 1 s", "restart@1s"),
     ("restart", "down 20 ms", "restart@1s+20ms"),
     ("mixed", "1 % each", "drop=0.01,dup=0.01,corrupt=0.01:2bits,masq=0.01,delay=1ms~1ms"),
+    # The actuator side: the firmware's TorqueCommand frames lost, delayed or corrupted on their way to the
+    # host (hold the last torque, zero it after ACTUATOR_TIMEOUT_PERIODS); see TORQUE_DIRECTION_KINDS.
+    ("drop torque", "2 %", "drop[torque]=0.02"),
+    ("burst torque", "50 ms", "burst[torque]=50ms@1s"),
+    ("delay torque", "2 ms", "delay[torque]=2ms"),
+    ("corrupt torque", "5 %", "corrupt[torque]=0.05:2bits"),
 )
 #: The reduced matrix CI runs in the guest (one scenario): each kind once.
 QUICK_MATRIX: tuple[tuple[str, str, str], ...] = (
@@ -85,14 +91,57 @@ QUICK_MATRIX: tuple[tuple[str, str, str], ...] = (
     ("flood", "2000/s", "flood=2000/s@0.3s-0.6s"),
     ("flood starving", "8000/s 30 ms", "flood=8000/s@0.5s-0.53s:0x000"),
     ("restart", "down 20 ms", "restart@0.5s+20ms"),
+    ("drop torque", "2 %", "drop[torque]=0.02"),
+    ("burst torque", "50 ms", "burst[torque]=50ms@0.5s"),
+    ("corrupt torque", "5 %", "corrupt[torque]=0.05:2bits"),
 )
 QUICK_SCENARIOS = ("case3-matched",)
 FULL_SCENARIOS = ("case3-matched", "case1-tilt-position")
 #: Ladders of the limit search (ascending).
 DROP_LADDER = (0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.08)
+#: The drop-rate limit loses frames of every kind: the host's (sensors, command, SimClock: ``all``) and,
+#: where the spec parser supports it, the firmware's TorqueCommand on its way back (``torque``).
+DROP_LIMIT_TARGETS = ("all", "torque")
+#: Seeds of every drop-rate rung (all must balance).
+LIMIT_SEEDS = (1, 2, 3, 4, 5)
 DELAY_LADDER_MS = (1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0)
 #: Kinds whose false accepts must be 0 (every frame of theirs is built to be rejected).
 ZERO_FALSE_ACCEPT_KINDS = ("corrupt", "masq", "dup", "flood", "mixed")
+
+
+def spec_supported(spec: str) -> str | None:
+    """None if the fault-spec parser takes ``spec``, else its one-line reason.
+
+    The torque-direction items (``drop[torque]=...`` etc.) need the injector to act on the firmware's
+    frames too; a parser that rejects ``torque`` for that kind makes the campaign skip the row with the
+    reason printed, instead of failing the whole campaign.
+    """
+    from .faultbus import FaultSpec
+
+    try:
+        FaultSpec.parse(spec)
+    except UsageError as exc:
+        return str(exc)
+    return None
+
+
+def runnable(matrix: Sequence[tuple[str, str, str]],
+             skipped: Callable[[str, str], None] | None = None) -> list[tuple[str, str, str]]:  # fmt: skip
+    """The rows of ``matrix`` whose spec parses; ``skipped(spec, reason)`` hears of every other."""
+    out = []
+    for row in matrix:
+        why = spec_supported(row[2])
+        if why is None:
+            out.append(row)
+        elif skipped is not None:
+            skipped(row[2], why)
+    return out
+
+
+def drop_limit_spec(rate: float) -> str:
+    """The spec of one drop-rate rung: ``drop[T]=rate`` for every target of DROP_LIMIT_TARGETS the parser takes."""
+    items = [f"drop[{t}]={rate:g}" for t in DROP_LIMIT_TARGETS]
+    return ",".join(i for i in items if spec_supported(i) is None)
 
 
 @dataclass
@@ -135,6 +184,12 @@ class Cell:
             "max_tilt_rad": r.get("max_tilt_rad"),
             "max_tilt_after_fault_rad": r.get("max_tilt_after_fault_rad"),
             "torque_excursions": r.get("torque_excursions", 0),
+            # the actuator side (torque frames on their way to the host): frames the injector touched, the
+            # host's rejections of them, and the periods the actuator held / zeroed the torque
+            "torque_faulted": (r.get("actuator") or {}).get("faulted", 0),
+            "torque_rejected_by_host": sum((r.get("host_rejects") or {}).values()),
+            "actuator_held_periods": (r.get("actuator") or {}).get("held_periods"),
+            "actuator_zeroed": (r.get("actuator") or {}).get("zeroed", 0),
             "crashes": r.get("firmware_crashes", 0),
             "sanitizer_reports": r.get("sanitizer_reports", 0),
             "steps": self.steps,
@@ -216,7 +271,13 @@ def _slug(spec: str) -> str:
 def run_matrix(matrix: Sequence[tuple[str, str, str]], scenarios: Sequence[str], *, ts_list: Sequence[float] = (5.0,),
                seed: int = 1, duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None,
                progress: Callable[[Cell], None] | None = None) -> list[Cell]:  # fmt: skip
-    """Every (matrix row, scenario, Ts) cell."""
+    """Every (matrix row, scenario, Ts) cell; a row whose spec the parser rejects is skipped, its reason printed."""
+    import sys
+
+    def skipped(spec: str, why: str) -> None:
+        print(f"twmr: skipping {spec!r}: {why} (needs the injector on the firmware's frames)", file=sys.stderr)
+
+    matrix = runnable(matrix, skipped)
     cells = []
     for ts_ms in ts_list:
         for name in scenarios:
@@ -241,14 +302,14 @@ class Limit:
     runs: list[dict[str, object]] = field(default_factory=list)
 
 
-def search_limits(ts_list: Sequence[float], scen_name: str, *, seeds: Sequence[int] = (1, 2, 3),
+def search_limits(ts_list: Sequence[float], scen_name: str, *, seeds: Sequence[int] = LIMIT_SEEDS,
                   duration_s: float = 3.0, channel: str = "vcan0",
                   progress: Callable[[Cell], None] | None = None) -> list[Limit]:  # fmt: skip
     """Per Ts: the largest drop rate (all ``seeds`` must balance) and the largest constant delay that balance."""
     limits = []
     for ts_ms in ts_list:
         for what, ladder, make, runs_seeds in (
-            ("drop rate", DROP_LADDER, lambda v: f"drop={v:g}", seeds),
+            ("drop rate", DROP_LADDER, drop_limit_spec, seeds),
             ("delay ms", DELAY_LADDER_MS, lambda v: f"delay={v:g}ms", seeds[:1]),
         ):
             lim = Limit(what, ts_ms, scen_name, None, None)
@@ -331,10 +392,11 @@ def verdict(cells: Sequence[Cell]) -> list[str]:
 
 
 def markdown_table(cells: Sequence[Cell]) -> str:
-    """The campaign as a Markdown table (docs/faults.md)."""
+    """The campaign as a Markdown table (docs/faults.md); the actuator-side columns are the last three."""
     head = (
         "scenario", "Ts ms", "fault", "rate", "injected", "built invalid", "rejected of those", "fw rejects",
         "false accepts", "FAULT", "time to FAULT ms", "balance held", "max tilt after t0 rad", "frame mismatches",
+        "host rejects", "actuator held periods", "actuator zeroed",
     )  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in cells:
@@ -347,6 +409,8 @@ def markdown_table(cells: Sequence[Cell]) -> str:
             r["fault"] or ("restart seen" if r["restart_detected"] else "-"),
             "-" if ttf is None else f"{ttf:g}", "yes" if r["balance_held"] else "no",
             "-" if tilt is None else f"{tilt:.3f}", r["mismatches"] if not c.error else f"error: {c.error}",
+            r["torque_rejected_by_host"], "-" if r["actuator_held_periods"] is None else r["actuator_held_periods"],
+            r["actuator_zeroed"],
         )  # fmt: skip
         lines.append("| " + " | ".join(str(v) for v in vals) + " |")
     return "\n".join(lines)

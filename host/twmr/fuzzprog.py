@@ -218,6 +218,17 @@ def seed_programs(codec: proto_mod.TwmrProtocol | None = None) -> dict[str, byte
     p.tx_failed()
     seeds["every_rejection"] = p
     p = Program()
+    p.in_sequence(cmd, command_payload(4))  # IDENTIFY: FwIdentity, no mode change
+    p.in_sequence(cmd, command_payload(1))
+    # The counter window (MaxDeltaCounter 4), absolute counters per set: the first starts each sequence,
+    # then deltas 2, 3, 4 (OKSOMELOST), 5 (WRONGSEQUENCE, resynchronised), 1, 0 (REPEATED), 3, 5, 1.
+    for k, c in enumerate((0, 2, 5, 9, 14, 0, 0, 3, 8, 9)):
+        for fid, payload in ((imu, imu_payload(50 + k, -3, 4)), (wl, wheel_payload(10 * k, 5)),
+                             (wr, wheel_payload(-10 * k, -5))):  # fmt: skip
+            p.protected(fid, bytes([0, c]) + payload[2:])
+        p.tick()
+    seeds["counter_window"] = p
+    p = Program()
     p.in_sequence(cmd, command_payload(1))
     sets(p, 2, tick=True)
     sets(p, 1, pitch=20000)  # beyond the tilt limit

@@ -113,6 +113,7 @@ class FirmwareModel:
         self.last_counter = [0] * 5
         self.rejects = [0] * 6
         self.incomplete_sets = 0
+        self.lost_frames = 0  # proto_state.lost_frames: frames skipped inside the counter window
         self.pending_mask = 0
         self.pending_counter = 0
         self.pending = [0] * 7  # pitch, rate, yaw, enc_l, enc_r, speed_l, speed_r
@@ -151,11 +152,14 @@ class FirmwareModel:
         if counter == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(self._seeds[frame_id], data[1:]):
             return self._reject(BAD_CRC)
         if self.seen[rx]:
-            if counter == self.last_counter[rx]:
+            status = e2e.check_counter(self.last_counter[rx], counter)  # the one rule (proto.c mirrors it)
+            if status is e2e.CounterStatus.REPEATED:
                 return self._reject(REPEATED)
-            if counter != (self.last_counter[rx] + 1) % e2e.COUNTER_MODULUS:
+            if status is e2e.CounterStatus.WRONGSEQUENCE:
                 self.last_counter[rx] = counter
                 return self._reject(SKIPPED)
+            if status is e2e.CounterStatus.OKSOMELOST:
+                self.lost_frames += e2e.counter_delta(self.last_counter[rx], counter) - 1
         self.seen[rx] = True
         self.last_counter[rx] = counter
         if rx == 0:

@@ -492,12 +492,12 @@ int main(int argc, char **argv)
             "twmr-fw-linux: rx %" PRIu64 " tx %" PRIu64 " tx_errors %" PRIu64 " ticks %" PRIu64 " late %" PRIu64
             " steps %" PRIu32 " mode %d fault %d rejects id %" PRIu32 " dlc %" PRIu32 " crc %" PRIu32
             " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32
-            " clock_lost %" PRIu64 "\n",
+            " clock_lost %" PRIu64 " lost_frames %" PRIu32 "\n",
             stats.rx_frames, stats.tx_frames, stats.tx_errors, stats.ticks, stats.ticks_late, fw.steps_done,
             (int)fw.mode.mode, (int)fw.mode.fault, fw.proto.rejects[PROTO_REJ_WRONG_ID],
             fw.proto.rejects[PROTO_REJ_WRONG_DLC], fw.proto.rejects[PROTO_REJ_BAD_CRC],
             fw.proto.rejects[PROTO_REJ_REPEATED_COUNTER], fw.proto.rejects[PROTO_REJ_SKIPPED_COUNTER],
-            fw.proto.rejects[PROTO_REJ_OUT_OF_RANGE], fw.clock_frames, stats.clock_lost);
+            fw.proto.rejects[PROTO_REJ_OUT_OF_RANGE], fw.clock_frames, stats.clock_lost, fw.proto.lost_frames);
     if (timer_fd >= 0) {
         close(timer_fd);
     }

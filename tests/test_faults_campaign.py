@@ -1,0 +1,39 @@
+"""The campaign's bookkeeping on the host (no CAN): torque-direction rows, the drop-limit spec, the table."""
+
+from __future__ import annotations
+
+from twmr import faults
+
+
+def test_torque_direction_rows_use_the_torque_target_of_each_kind():
+    kinds = {spec.split("[")[0] for _k, _r, spec in faults.FULL_MATRIX if "[torque]" in spec and "masq" not in spec}
+    assert kinds == {"drop", "burst", "delay", "corrupt"}
+    assert {spec.split("[")[0] for _k, _r, spec in faults.QUICK_MATRIX if "[torque]" in spec} >= {"drop", "corrupt"}
+
+
+def test_rows_the_parser_refuses_are_skipped_with_their_reason():
+    heard: list[tuple[str, str]] = []
+    rows = faults.runnable(faults.QUICK_MATRIX, lambda spec, why: heard.append((spec, why)))
+    assert len(rows) + len(heard) == len(faults.QUICK_MATRIX)
+    assert all(why and spec in why for spec, why in heard)  # the parser's one line names the item
+    assert all(faults.spec_supported(r[2]) is None for r in rows)
+    assert ("none", "-", "drop=0") in rows
+
+
+def test_the_drop_limit_loses_every_frame_kind_the_parser_takes():
+    spec = faults.drop_limit_spec(0.02)
+    assert spec.startswith("drop[all]=0.02")
+    assert ("drop[torque]=0.02" in spec) == (faults.spec_supported("drop[torque]=0.02") is None)
+    assert len(faults.LIMIT_SEEDS) == 5
+
+
+def test_the_table_has_the_actuator_columns():
+    cell = faults.Cell("drop", "2 %", "drop=0.02", "case3-matched", 5.0, 1,
+                       report={"actuator": {"held_periods": 7, "zeroed": 1, "faulted": 3},
+                               "host_rejects": {"bad_crc": 2}})  # fmt: skip
+    row = cell.row()
+    assert (row["actuator_held_periods"], row["actuator_zeroed"], row["torque_faulted"]) == (7, 1, 3)
+    assert row["torque_rejected_by_host"] == 2
+    md = faults.markdown_table([cell])
+    assert md.splitlines()[0].endswith("| host rejects | actuator held periods | actuator zeroed |")
+    assert md.splitlines()[2].endswith("| 2 | 7 | 1 |")
