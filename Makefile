@@ -12,7 +12,7 @@ SCENARIO ?= case3-matched
 OUT ?= out
 GUEST_OUT := build/guest
 
-.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare fuzz faults codegen-check
+.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare fuzz faults inproc codegen-check
 
 ## setup: system packages (QEMU + guest kernel for vcan, ARM toolchain) and the Python venv
 setup: setup-python setup-system
@@ -40,7 +40,7 @@ hil: setup firmware
 	$(TWMR) hil $(SCENARIO) --plot $(OUT)/hil-$(SCENARIO).png --log $(OUT)/hil-$(SCENARIO).log --csv $(OUT)/hil-$(SCENARIO).csv
 
 ## test: every suite; CI runs exactly this
-test: setup firmware lint codegen-check test-host verify pil compare fuzz faults test-guest
+test: setup firmware lint codegen-check test-host verify pil compare fuzz faults inproc test-guest
 
 lint:
 	$(VENV)/bin/ruff check host tests bench
@@ -65,6 +65,12 @@ fuzz:
 # The reduced fault campaign over vcan (inside the guest kernel): 0 false accepts, 0 crashes, 0 torque excursions.
 faults:
 	mkdir -p artifacts && $(TWMR) faults --quick --markdown artifacts/faults.md
+
+# The high-volume fault campaign on the firmware core in-process (a shared library, the same injector and
+# model as `faults`, plus a UBSan + ASan replay of every wire stream): >= 10^5 faults, 0 false accepts.
+inproc: setup-python
+	$(MAKE) -C firmware/inproc
+	mkdir -p artifacts && $(PY) -m twmr.inproc --faults 100000 | tee artifacts/inproc.md
 
 # The comparison report for a small sweep, kept as a CI artifact (git-ignored).
 compare:
