@@ -70,7 +70,7 @@ faults:
 # model as `faults`, plus a UBSan + ASan replay of every wire stream): >= 10^5 faults, 0 false accepts.
 inproc: setup-python
 	$(MAKE) -C firmware/inproc
-	mkdir -p artifacts && $(PY) -m twmr.inproc --faults 100000 | tee artifacts/inproc.md
+	mkdir -p artifacts && $(PY) -m twmr.inproc --faults 100000 --interface wire | tee artifacts/inproc.md
 
 # The comparison report for a small sweep, kept as a CI artifact (git-ignored).
 compare:

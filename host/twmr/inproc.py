@@ -155,7 +155,8 @@ class InProcessFirmware:
 #: SimClock). Rates are high on purpose: it is the firmware's checks, not the balance, under test.
 CAMPAIGN: tuple[tuple[str, str], ...] = (
     ("drop", "drop[all]=0.3"),
-    ("burst", ",".join(f"burst[all]=12@{0.1 + 0.1 * i:g}s" for i in range(600))),
+    # 20 bursts of 400 frames (100 periods of total loss: WATCHDOG, then CLEAR_FAULT and ENABLE), 1 s apart
+    ("burst", ",".join(f"burst[all]=400@{0.5 + i:g}s" for i in range(20))),
     ("delay", "delay[all]=3ms~3ms"),
     ("dup", "dup[all]=0.4"),
     ("reorder", "reorder[all]=0.4"),
