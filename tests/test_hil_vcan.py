@@ -71,7 +71,7 @@ def test_realtime_mode_reports_latency_and_matches_twin() -> None:
 
 
 def test_missing_firmware_is_a_reported_timeout_not_a_hang() -> None:
-    with pytest.raises(HilError, match="did not enter RUN"):
+    with pytest.raises(HilError, match="no FwIdentity from the firmware"):  # the start-up check comes first
         run_hil("case1-rates", channel=CHANNEL, firmware=None, timeout_s=0.2, duration_s=0.1)
 
 

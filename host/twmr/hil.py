@@ -62,6 +62,7 @@ _FW_IDS = (
     proto_mod.FW_STATUS_ID,
     proto_mod.FW_TELEMETRY_ID,
     proto_mod.FW_REJECTS_ID,
+    proto_mod.FW_IDENTITY_ID,
 )
 
 
@@ -435,7 +436,7 @@ def run_hil(
             r = _Runner(bus, fw, fx, timeout_s)
             pos_raw, head_raw = _refs_raw(scen, 0.0)
             r.command(proto_mod.ModeRequest.IDENTIFY, pos_raw, head_raw)  # another protocol or design: HilError
-            identity.expect(lambda deadline: r.receive(deadline, -1), fx.design.sha256())
+            identity.expect(lambda d: r.receive(d, -1), fx.design.sha256(), timeout_s=max(2.0, 5 * timeout_s))
             r.command(proto_mod.ModeRequest.ENABLE, pos_raw, head_raw)
             r.wait_mode(proto_mod.Mode.RUN, timeout_s=max(2.0, 5 * timeout_s))
             r.twin.reset()
