@@ -22,8 +22,8 @@ def test_rows_the_parser_refuses_are_skipped_with_their_reason():
 
 def test_the_drop_limit_loses_every_frame_kind_the_parser_takes():
     spec = faults.drop_limit_spec(0.02)
-    assert spec.startswith("drop[all]=0.02")
-    assert ("drop[torque]=0.02" in spec) == (faults.spec_supported("drop[torque]=0.02") is None)
+    assert spec.startswith("drop[all]=0.02@1ms-")  # the run's ENABLE at t = 0 is not dropped
+    assert ("drop[torque]=0.02" in spec) == (faults.spec_supported("drop[torque]=0.02@1ms-") is None)
     assert len(faults.LIMIT_SEEDS) == 5
 
 

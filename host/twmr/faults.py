@@ -139,8 +139,12 @@ def runnable(matrix: Sequence[tuple[str, str, str]],
 
 
 def drop_limit_spec(rate: float) -> str:
-    """The spec of one drop-rate rung: ``drop[T]=rate`` for every target of DROP_LIMIT_TARGETS the parser takes."""
-    items = [f"drop[{t}]={rate:g}" for t in DROP_LIMIT_TARGETS]
+    """The spec of one drop-rate rung: ``drop[T]=rate@1ms-`` for every target of DROP_LIMIT_TARGETS the parser takes.
+
+    From 1 ms on: the ENABLE that starts the run (t = 0) is not part of the experiment (a run whose ENABLE
+    was dropped never starts, which is not a loss of balance).
+    """
+    items = [f"drop[{t}]={rate:g}@1ms-" for t in DROP_LIMIT_TARGETS]
     return ",".join(i for i in items if spec_supported(i) is None)
 
 
