@@ -1,16 +1,23 @@
-"""End-to-end protection of CAN frames: CRC8 (SAE J1850), AUTOSAR E2E profile 11 protect/check, alive counters.
+"""End-to-end protection of CAN frames: CRC-8H2F, the E2E protect/check of our profile, alive counters with a window.
 
-The variant (docs/protocol.md, "E2E protection") is AUTOSAR E2E profile 11 with
-``DataIDMode = BOTH`` on a classic 8-byte CAN frame:
+The variant (docs/protocol.md, "E2E protection") is the frame layout of AUTOSAR
+E2E profile 11 with ``DataIDMode = BOTH`` on a classic 8-byte CAN frame, with
+the CRC polynomial of profile 2 (CRC-8H2F) and a profile-4-style counter window:
 
 * byte 0 is the CRC, the low nibble of byte 1 the alive counter (0..14; 15 is
   invalid and never sent), every other bit is payload;
-* ``crc = CRC8(data_id & 0xFF, data_id >> 8, byte 1, ..., byte 7)`` with the
-  SAE J1850 polynomial 0x1D, MSB first, the register starting at 0x00 and no
-  final XOR. In AUTOSAR terms: ``Crc_CalculateCRC8`` chained with start value
-  0xFF and ``IsFirstCall = FALSE`` (which un-XORs the start value to 0x00),
-  the final result XORed with 0xFF. The data ID travels in no frame: it only
-  seeds the CRC, so a frame sent under the wrong identity fails the check.
+* ``crc = CRC8H2F(data_id & 0xFF, data_id >> 8, byte 1, ..., byte 7)`` with the
+  polynomial 0x2F (x^8+x^5+x^3+x^2+x+1, AUTOSAR's CRC-8H2F), MSB first, the
+  register starting at 0x00 and no final XOR. In AUTOSAR terms:
+  ``Crc_CalculateCRC8H2F`` chained with start value 0xFF and
+  ``IsFirstCall = FALSE`` (which un-XORs the start value to 0x00), the final
+  result XORed with 0xFF. The data ID travels in no frame: it only seeds the
+  CRC, so a frame sent under the wrong identity fails the check. Over our 72
+  CRC-covered bits (data ID + bytes 1..7) plus the 8 CRC bits the code has
+  Hamming distance 4: every 1-, 2- and 3-bit error is detected
+  (tests/test_crc_exhaustive.py; J1850's 0x1D had distance 3 here);
+* the receiver accepts a counter up to ``MAX_DELTA_COUNTER`` ahead of the last
+  one (``check_counter``): one lost frame costs no further frame.
 
 Everything here is a pure function on ints and bytes; the stateful parts
 (the last counter seen per message) live with the caller.
@@ -20,8 +27,8 @@ from __future__ import annotations
 
 import enum
 
-#: The SAE J1850 CRC8 generator polynomial x^8 + x^4 + x^3 + x^2 + 1, without the x^8 term.
-CRC8_J1850_POLY = 0x1D
+#: The CRC-8H2F generator polynomial x^8 + x^5 + x^3 + x^2 + x + 1 (AUTOSAR E2E profile 2), without x^8.
+CRC8H2F_POLY = 0x2F
 #: Alive counters run 0, 1, ..., 14, 0, ... (E2E profiles 1 and 11); 15 is not a valid counter.
 COUNTER_MODULUS = 15
 COUNTER_INVALID = 0xF
@@ -39,19 +46,19 @@ def _make_table(poly: int) -> tuple[int, ...]:
 
 
 #: ``CRC8_TABLE[r]`` is the register after shifting the byte ``r`` through the polynomial (MSB first).
-CRC8_TABLE = _make_table(CRC8_J1850_POLY)
+CRC8_TABLE = _make_table(CRC8H2F_POLY)
 
 
 def crc8_update(reg: int, data: bytes | bytearray | memoryview) -> int:
-    """Feed ``data`` through the J1850 CRC register ``reg`` (no init, no final XOR) and return the new register."""
+    """Feed ``data`` through the CRC-8H2F register ``reg`` (no init, no final XOR) and return the new register."""
     table = CRC8_TABLE
     for byte in data:
         reg = table[reg ^ byte]
     return reg
 
 
-def crc8_j1850(data: bytes | bytearray | memoryview) -> int:
-    """The AUTOSAR ``Crc_CalculateCRC8`` (SAE J1850: init 0xFF, final XOR 0xFF); ``b"123456789"`` gives 0x4B."""
+def crc8h2f(data: bytes | bytearray | memoryview) -> int:
+    """The AUTOSAR ``Crc_CalculateCRC8H2F`` (init 0xFF, final XOR 0xFF); ``b"123456789"`` gives 0xDF."""
     return crc8_update(0xFF, data) ^ 0xFF
 
 
@@ -104,12 +111,30 @@ def check(data_id: int, frame: bytes | bytearray | memoryview) -> bool:
 
 
 class CounterStatus(enum.Enum):
-    """Outcome of comparing a received alive counter with the last one accepted for the same message."""
+    """Outcome of comparing a received alive counter with the last one accepted for the same message.
+
+    The states of AUTOSAR E2E profiles 4-7 (``E2E_P0xCheckStatusType``), plus INITIAL for the first frame.
+    """
 
     OK = "ok"  #: exactly the successor of the last counter
+    OKSOMELOST = "oksomelost"  #: 2..MAX_DELTA_COUNTER ahead: accepted, the frames in between were lost
     INITIAL = "initial"  #: no counter was accepted before: any valid counter starts the sequence
-    REPEATED = "repeated"  #: same counter as last time (a replayed or duplicated frame)
-    SKIPPED = "skipped"  #: one or more frames were lost in between (or the sender restarted)
+    REPEATED = "repeated"  #: same counter as last time (a replayed or duplicated frame): rejected
+    WRONGSEQUENCE = "skipped"  #: more than MAX_DELTA_COUNTER ahead (or behind): rejected, the reference moves
+    SKIPPED = "skipped"  #: the protocol-1 name of WRONGSEQUENCE (FwRejects.SkippedCounter), an alias
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the receiver takes the frame (OK, OKSOMELOST, INITIAL)."""
+        return self in (CounterStatus.OK, CounterStatus.OKSOMELOST, CounterStatus.INITIAL)
+
+
+#: The largest counter jump accepted (E2E ``MaxDeltaCounter``): the watchdog's N = ``WATCHDOG_PERIODS`` = 4.
+#: The watchdog rides through N - 1 lost sets in a row; the frame after them has delta N and is taken, so
+#: the counter never costs a set the watchdog would have tolerated. A wider window gains nothing (N lost
+#: sets latch FAULT) and only widens what a stale frame can slip into (docs/faults.md, "The counter
+#: window"). Generated into twmr_e2e.h as TWMR_E2E_MAX_DELTA_COUNTER.
+MAX_DELTA_COUNTER = 4
 
 
 def counter_delta(last: int, received: int) -> int:
@@ -117,13 +142,15 @@ def counter_delta(last: int, received: int) -> int:
     return (received - last) % COUNTER_MODULUS
 
 
-def check_counter(last: int | None, received: int) -> CounterStatus:
+def check_counter(last: int | None, received: int, max_delta: int = MAX_DELTA_COUNTER) -> CounterStatus:
     """Classify ``received`` against ``last`` (None before the first accepted frame).
 
-    Only the exact successor is OK: a repeat or any gap is rejected. The
-    caller accepts the frame on OK/INITIAL and, on SKIPPED, takes ``received``
-    as the new reference (resynchronisation) while still rejecting the frame;
-    on REPEATED the reference stays.
+    The one rule of the firmware (proto.c), the model (fwmodel) and the host's
+    receivers: delta 1 is OK, 2..``max_delta`` OKSOMELOST (accepted; delta - 1
+    frames were lost), 0 REPEATED (rejected, the reference stays), anything
+    else WRONGSEQUENCE (rejected, and ``received`` becomes the reference, so
+    the sequence resynchronises on the next frame). The caller takes
+    ``received`` as the new reference on every status but REPEATED.
     """
     if not 0 <= received < COUNTER_MODULUS:
         raise ValueError(f"alive counter must be 0..{COUNTER_MODULUS - 1}, got {received!r}")
@@ -134,4 +161,6 @@ def check_counter(last: int | None, received: int) -> CounterStatus:
         return CounterStatus.OK
     if delta == 0:
         return CounterStatus.REPEATED
-    return CounterStatus.SKIPPED
+    if delta <= max_delta:
+        return CounterStatus.OKSOMELOST
+    return CounterStatus.WRONGSEQUENCE

@@ -48,7 +48,7 @@ _INT32_MIN = -0x80000000
 #: A frame the model sends: (arbitration ID, payload).
 Sent = tuple[int, bytes]
 _TX_INDEX = {proto_mod.TORQUE_COMMAND_ID: 0, proto_mod.FW_STATUS_ID: 1, proto_mod.FW_TELEMETRY_ID: 2,
-             proto_mod.FW_REJECTS_ID: 3}  # fmt: skip
+             proto_mod.FW_REJECTS_ID: 3, proto_mod.FW_IDENTITY_ID: 4}  # fmt: skip
 
 
 @dataclass
@@ -59,6 +59,7 @@ class _Tx:
     status: bool = False
     telemetry: tuple[int, int, int] | None = None  # sensor counter, s1, s2
     rejects: bool = False
+    identity: bool = False
 
 
 @dataclass
@@ -118,6 +119,7 @@ class FirmwareModel:
         self.last_counter = [0] * 5
         self.rejects = [0] * 6
         self.incomplete_sets = 0
+        self.lost_frames = 0  # proto_state.lost_frames: frames skipped inside the counter window
         self.pending_mask = 0
         self.pending_counter = 0
         self.pending = [0] * 7  # pitch, rate, yaw, enc_l, enc_r, speed_l, speed_r
@@ -132,7 +134,7 @@ class FirmwareModel:
         self.twin.reset()
         self.steps_done = 0
         self.saturation_count = 0
-        self.tx_counter = [0, 0, 0, 0]  # torque, status, telemetry, rejects
+        self.tx_counter = [0, 0, 0, 0, 0]  # torque, status, telemetry, rejects, identity
         self.ticks_since_heartbeat = 0
         self.rejects_reported = 0
         self.controller_steps = 0
@@ -156,18 +158,21 @@ class FirmwareModel:
         counter = data[1] & 0xF
         if counter == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(self._seeds[frame_id], data[1:]):
             return self._reject(BAD_CRC)
-        status = e2e.check_counter(self.last_counter[rx] if self.seen[rx] else None, counter)
-        if status is e2e.CounterStatus.REPEATED:
-            return self._reject(REPEATED)
-        if status is e2e.CounterStatus.SKIPPED:
-            self.last_counter[rx] = counter
-            return self._reject(SKIPPED)
+        if self.seen[rx]:
+            status = e2e.check_counter(self.last_counter[rx], counter)  # the one rule (proto.c mirrors it)
+            if status is e2e.CounterStatus.REPEATED:
+                return self._reject(REPEATED)
+            if status is e2e.CounterStatus.WRONGSEQUENCE:
+                self.last_counter[rx] = counter
+                return self._reject(SKIPPED)
+            if status is e2e.CounterStatus.OKSOMELOST:
+                self.lost_frames += e2e.counter_delta(self.last_counter[rx], counter) - 1
         self.seen[rx] = True
         self.last_counter[rx] = counter
         if rx == 0:
             request = data[1] >> 4
             pos, head = _s32(data, 2), _s16(data, 6)
-            if request > 3 or pos == _INT32_MIN or head == _INT16_MIN:
+            if request > proto_mod.ModeRequest.IDENTIFY or pos == _INT32_MIN or head == _INT16_MIN:
                 return self._reject(OUT_OF_RANGE)
             self.position_ref_raw, self.heading_ref_raw = pos, head
             self._request = request
@@ -275,6 +280,11 @@ class FirmwareModel:
                 out.append((proto_mod.FW_REJECTS_ID, self.codec.encode_rejects(c[3], tuple(self.rejects))))
             c[3] = (c[3] + 1) % e2e.COUNTER_MODULUS
             self.rejects_reported = sum(self.rejects)
+        if tx.identity:
+            if want is None or proto_mod.FW_IDENTITY_ID in want:
+                data = self.codec.encode_identity(c[4], self.codec.version, self.cfg.design_tag)
+                out.append((proto_mod.FW_IDENTITY_ID, data))
+            c[4] = (c[4] + 1) % e2e.COUNTER_MODULUS
         return out
 
     def torque_frame(self, counter: int, sensor_counter: int, torque_left_raw: int, torque_right_raw: int,
@@ -323,6 +333,7 @@ class FirmwareModel:
             tx.rejects = sum(self.rejects) != self.rejects_reported
         elif v.kind == "command":
             req = self._request
+            tx.identity = req == proto_mod.ModeRequest.IDENTIFY
             if req == proto_mod.ModeRequest.ENABLE and self.mode == proto_mod.Mode.IDLE:
                 self.mode, self.missed_periods, self.stepped = proto_mod.Mode.RUN, 0, False
                 self.twin.reset()
@@ -338,6 +349,11 @@ class FirmwareModel:
             self.clock_frames += 1
             for _ in range(self._ticks):
                 self._tick_into(tx)
+        return self._flush(tx)
+
+    def on_boot(self) -> list[Sent]:
+        """``fw_on_boot``: the FwIdentity a port sends once it can."""
+        tx = _Tx(identity=True)
         return self._flush(tx)
 
     def on_tick(self) -> list[Sent]:

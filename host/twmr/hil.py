@@ -63,7 +63,7 @@ from typing import Literal
 
 import numpy as np
 
-from . import __version__, e2e
+from . import __version__, e2e, identity
 from . import protocol as proto_mod
 from .designfile import DesignFile, load_design
 from .errors import HilError, SimulationDiverged, UsageError
@@ -544,6 +544,25 @@ class HilLoop:
             return True
 
     # -------------------------------------------------------------------- the run ----
+    def identify(self) -> None:
+        """IDENTIFY, and the firmware's FwIdentity checked first: another protocol or design is a one-line HilError."""
+        self.listen((proto_mod.FW_IDENTITY_ID,))  # drops what was queued, the boot identity included
+        self.command(proto_mod.ModeRequest.IDENTIFY)
+        self._feed(self.bus.drain_wire(), [])  # the oracle sees the command; its answer is checked here
+
+        def receive(deadline: float) -> Frame | None:
+            while (left := deadline - time.monotonic()) > 0:
+                f = self.bus.recv(min(left, 0.05))
+                if f is not None:
+                    self.received += 1
+                    return f
+                if self.fw is not None and not self.fw.alive():
+                    return None
+            return None
+
+        limit_s = max(identity.IDENTIFY_TIMEOUT_S, 5 * self.timeout_s)
+        identity.expect(receive, self.fx.design.sha256(), timeout_s=limit_s)
+
     def enable(self) -> None:
         """ENABLE, and the firmware in RUN (strict: its answer predicted; loose: watched for)."""
         if self.strict:
@@ -652,6 +671,7 @@ class HilLoop:
         try:
             self.listen(FW_IDS)  # bus first, so that no firmware frame is missed
             self.start_firmware()
+            self.identify()
             self.enable()
             t0_wall = time.monotonic()
             for k in range(self.n):

@@ -393,6 +393,11 @@ int main(int argc, char **argv)
 
     printf("ready\n");
     fflush(stdout);
+    {
+        fw_out_frames boot; /* FwIdentity: the host refuses another protocol version or design */
+        fw_on_boot(&fw, &boot);
+        port_send_all(&fw, can_fd, &boot, &stats);
+    }
     if (opt.clock == PORT_CLOCK_CAN) {
         fprintf(stderr, "twmr-fw-linux: on %s, clock can (timeout %ld ms), ids 0x%03X/0x%03X\n", opt.channel,
                 opt.clock_timeout_ms, (unsigned)TWMR_ID_BLOCK_BASE, (unsigned)TWMR_ID_BLOCK_MASK);
@@ -489,13 +494,13 @@ int main(int argc, char **argv)
     fprintf(stderr,
             "twmr-fw-linux: rx %" PRIu64 " tx %" PRIu64 " tx_errors %" PRIu64 " ticks %" PRIu64 " late %" PRIu64
             " steps %" PRIu32 " mode %d fault %d rejects id %" PRIu32 " dlc %" PRIu32 " crc %" PRIu32
-            " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32 " clock_lost %" PRIu64
-            "\n",
+            " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32
+            " clock_lost %" PRIu64 " lost_frames %" PRIu32 "\n",
             stats.rx_frames, stats.tx_frames, stats.tx_errors, stats.ticks, stats.ticks_late, fw_steps_done(&fw),
             (int)fw_mode(&fw), (int)fw_fault(&fw), fw_rejects(&fw, PROTO_REJ_WRONG_ID),
             fw_rejects(&fw, PROTO_REJ_WRONG_DLC), fw_rejects(&fw, PROTO_REJ_BAD_CRC),
             fw_rejects(&fw, PROTO_REJ_REPEATED_COUNTER), fw_rejects(&fw, PROTO_REJ_SKIPPED_COUNTER),
-            fw_rejects(&fw, PROTO_REJ_OUT_OF_RANGE), fw_clock_frames(&fw), stats.clock_lost);
+            fw_rejects(&fw, PROTO_REJ_OUT_OF_RANGE), fw_clock_frames(&fw), stats.clock_lost, fw_lost_frames(&fw));
     if (timer_fd >= 0) {
         close(timer_fd);
     }
