@@ -28,12 +28,10 @@ def test_the_drop_limit_loses_every_frame_kind_the_parser_takes():
 
 
 def test_the_table_has_the_actuator_columns():
-    cell = faults.Cell("drop", "2 %", "drop=0.02", "case3-matched", 5.0, 1,
-                       report={"actuator": {"held_periods": 7, "zeroed": 1, "faulted": 3},
-                               "host_rejects": {"bad_crc": 2}})  # fmt: skip
+    cell = faults.Cell("drop", "2 %", "drop[torque]=0.02", "case3-matched", 5.0, 1,
+                       report={"torque_lost": 7, "actuator_timeouts": 1, "host_rejects": {"bad_crc": 2}})  # fmt: skip
     row = cell.row()
-    assert (row["actuator_held_periods"], row["actuator_zeroed"], row["torque_faulted"]) == (7, 1, 3)
-    assert row["torque_rejected_by_host"] == 2
+    assert (row["torque_lost"], row["actuator_timeouts"], row["torque_rejected_by_host"]) == (7, 1, 2)
     md = faults.markdown_table([cell])
-    assert md.splitlines()[0].endswith("| host rejects | actuator held periods | actuator zeroed |")
+    assert md.splitlines()[0].endswith("| host rejects | torque frames lost | actuator timeouts |")
     assert md.splitlines()[2].endswith("| 2 | 7 | 1 |")
