@@ -84,9 +84,11 @@ def test_only_an_explicit_clear_leaves_fault(tmp_path: Path):
     fault_t, clear_t = f["fault_t_s"], f["cleared_t_s"]
     during = [s for t, s in st if fault_t <= t < clear_t]
     assert during and all(s.mode == protocol.Mode.FAULT for s in during)  # the burst ended long before
-    after = [s.mode for t, s in st if t >= clear_t]
+    end_t = res.steps * TS  # where the loop's closing DISABLE goes out
+    after = [s.mode for t, s in st if clear_t <= t < end_t - 1e-9]
     assert after[0] == protocol.Mode.IDLE and protocol.Mode.RUN in after  # cleared, then enabled again
     assert after[-1] == protocol.Mode.RUN and res.steps == round(1.2 / TS) + 1
+    assert [s.mode for t, s in st if t >= end_t - 1e-9] == [protocol.Mode.IDLE]  # the run's DISABLE
 
 
 def test_corrupted_repeated_and_masquerading_frames_are_never_accepted():
