@@ -37,7 +37,8 @@ firmware: setup-python
 ## hil: the main job — a lockstep HIL run of $(SCENARIO) over vcan (inside the guest kernel when needed)
 hil: setup firmware
 	mkdir -p $(OUT)
-	$(TWMR) hil $(SCENARIO) --plot $(OUT)/hil-$(SCENARIO).png --log $(OUT)/hil-$(SCENARIO).log --csv $(OUT)/hil-$(SCENARIO).csv
+	$(TWMR) hil $(SCENARIO) --plot $(OUT)/hil-$(SCENARIO).png --log $(OUT)/hil-$(SCENARIO).log --csv $(OUT)/hil-$(SCENARIO).csv \
+	  --record $(OUT)/hil-$(SCENARIO).mcap
 
 ## test: every suite; CI runs exactly this
 test: setup firmware lint codegen-check test-host verify pil compare fuzz faults test-guest

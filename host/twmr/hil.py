@@ -27,6 +27,7 @@ import math
 import os
 import select
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -41,6 +42,7 @@ from . import protocol as proto_mod
 from .designfile import DesignFile, load_design
 from .errors import HilError, ProtocolError, UsageError
 from .fixedpoint import FixedPointDesign, fixed_point_design
+from .liveview import open_recorder
 from .model import FloatArray, plant
 from .sampled import SampledLoop
 from .scenarios import Scenario, scenario
@@ -348,6 +350,9 @@ def run_hil(
     seed: int = 0,
     events_path: Path | None = None,
     on_fault: str = "stop",
+    record_path: Path | None = None,
+    live_port: int | None = None,
+    live_host: str = "127.0.0.1",
 ) -> HilResult:
     """Run ``scenario_name`` with the firmware in the loop.
 
@@ -379,6 +384,8 @@ def run_hil(
     events_path : JSON lines of every action of the fault injector.
     on_fault : what the faulted run does when the firmware latches FAULT: ``stop``,
         ``clear`` (explicit CLEAR_FAULT, then ENABLE) or ``continue``.
+    record_path : an MCAP recording of the run (``twmr.recording``); None for none.
+    live_port, live_host : serve the run live to Foxglove (``twmr.liveview``) on this port (0: any free one).
 
     In lockstep the firmware this starts runs on the simulator's clock
     (``--clock can``): each step sends a SimClock frame, so the watchdog and the
@@ -398,6 +405,8 @@ def run_hil(
             raise UsageError("faults need --mode lockstep: in real time the firmware's clock makes them unrepeatable")
         if firmware is None:
             raise UsageError("faults need a firmware the runner starts (its restarts and exit counters are part of it)")
+        if record_path is not None or live_port is not None:
+            raise UsageError("--record and --live are not wired into fault runs yet (twmr.faultrun has its own loop)")
         from .faultrun import run_faulted  # only fault runs pay for the model and the injector
 
         return run_faulted(scen, fx=fx, pl=pl, spec=faults, seed=seed, interface=interface, channel=channel,
@@ -415,7 +424,11 @@ def run_hil(
     mismatches: list[Mismatch] = []
     n_mismatch = 0
     misses = 0
-    log = FrameLog(channel)
+    rec = open_recorder(record_path, live_port, live_host, scenario=scen.name, plant=pl.name, mode=mode,
+                        design_sha256=df.sha256(), ts_s=ts, faults=faults, seed=seed, interface=interface,
+                        channel=channel, firmware=firmware or "external")  # fmt: skip
+    s_scale, s_wire = 2.0 ** -float(fx.s_frac), 2.0**-proto_mod.S_WIRE_FRAC
+    log = FrameLog(channel) if rec is None else rec.frame_log(channel)
     # Lockstep: the simulator owns time (PX4 style): the firmware ticks on the SimClock frame
     # sent every step, so a slow emulated guest never looks like a lost bus. Realtime: it ticks at Ts.
     tick_us = 0 if mode == "lockstep" else round(ts * 1e6)
@@ -498,6 +511,8 @@ def run_hil(
                             f"timeout: no TorqueCommand for step {k} (t = {t_sim:.3f} s) within {timeout_s:g} s"
                         )
                     misses += 1
+                    if rec is not None:
+                        rec.event(t_sim, "deadline_miss", f"step {k}: no TorqueCommand within Ts, torque held")
                 else:
                     msg, tq = got
                     latency.append(time.monotonic() - t_sent)
@@ -508,9 +523,15 @@ def run_hil(
                         n_mismatch += 1
                         if len(mismatches) < 10:
                             mismatches.append(Mismatch(k, expected.hex(), bytes(msg.data).hex()))
+                        if rec is not None:
+                            rec.event(t_sim, "mismatch", f"step {k}: expected {expected.hex()}, got {msg.data.hex()}")
                     u_held = (tq.torque_left_raw * TORQUE_LSB_NM, tq.torque_right_raw * TORQUE_LSB_NM)
                 us[k] = u_held
                 ss[k] = r.twin.out.s_raw
+                if rec is not None:
+                    rec.step(t_sim, xs[k], (tq_exp[0] * TORQUE_LSB_NM, tq_exp[1] * TORQUE_LSB_NM), u_held,
+                             ss[k] * s_scale, (r.s_raw[0] * s_wire, r.s_raw[1] * s_wire) if telemetry else None,
+                             refs[k])  # fmt: skip
                 steps = k + 1
                 if bar is not None:
                     bar.update(1)
@@ -532,9 +553,10 @@ def run_hil(
     finally:
         if log_path is not None:
             log.write(log_path)
+        if rec is not None:
+            rec.close(sys.exc_info()[1], {"steps": steps, "mismatches": n_mismatch, "deadline_misses": misses})
         if bar is not None:
             bar.close()
-    s_scale = 2.0 ** -float(fx.s_frac)
     t = np.arange(steps, dtype=np.float64) * ts
     sim = SimResult(scen.name, pl.name, "oismc-firmware", t, xs[:steps], us[:steps], ss[:steps] * s_scale, refs[:steps])
     return HilResult(

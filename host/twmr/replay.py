@@ -1,7 +1,8 @@
 """Replay a recorded CAN log through the twin: does every torque frame match what the twin computes?
 
 The log is any python-can format (candump ``.log``, ``.asc``, ``.blf``) as
-written by ``twmr hil --log``. The replay follows the firmware's own rules:
+written by ``twmr hil --log``, or an MCAP recording (``twmr hil --record``).
+The replay follows the firmware's own rules:
 a HostCommand ENABLE resets the controller (s(0) = 0 at the next step) and
 sets the references; a sensor set is complete when the Imu, WheelLeft and
 WheelRight frames of one alive counter have arrived; the TorqueCommand that
@@ -21,6 +22,7 @@ from .designfile import DesignFile, load_design
 from .e2e import COUNTER_MODULUS as COUNTER_MOD
 from .errors import ProtocolError, UsageError
 from .fixedpoint import fixed_point_design
+from .recording import read_frames as read_mcap_frames
 from .sensors import RawInput
 from .twin import TwinController
 
@@ -64,7 +66,7 @@ def replay(log_path: Path, design_path: Path | None = None, *, design: DesignFil
     torque_counter: int | None = None
     step = 0
     try:
-        reader = can.LogReader(str(log_path))
+        reader = read_mcap_frames(log_path) if log_path.suffix == ".mcap" else can.LogReader(str(log_path))
     except (ValueError, OSError) as exc:
         raise UsageError(f"cannot read CAN log {log_path}: {exc}") from exc
     try:

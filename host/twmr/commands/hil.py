@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "  twmr hil case3-matched --plot out/hil.png\n"
             "  twmr hil case1-tilt-large --mode realtime --json\n"
             "  twmr hil case3-matched --interface socketcan --channel can0 --no-firmware   # a real board\n"
+            "  twmr hil case3-matched --record out/run.mcap   # open in Foxglove / PlotJuggler\n"
+            "  twmr hil case3-matched --mode realtime --live   # watch it: Foxglove, ws://127.0.0.1:8765\n"
             "  twmr hil case3-matched --duration 3 --faults drop=0.01,burst=40ms@2s --seed 7 --log out/f.log\n\n"
             "faults (docs/faults.md): --faults SPEC injects them between the host and the bus (lockstep only);\n"
             "the firmware model then predicts every frame the firmware sends, and the report counts what\n"
@@ -63,6 +65,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", type=Path, help="frame log: .log (candump), .asc or .blf")
     p.add_argument("--csv", type=Path, help="CSV of plant states, torques, sliding variables")
     p.add_argument("--plot", type=Path, help="PNG of the responses, torques and sliding variables")
+    p.add_argument("--record", type=Path, metavar="F.mcap",
+                   help="MCAP recording for Foxglove/PlotJuggler: frames, signals, state, torques, s, events")
+    p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the run live over the Foxglove WebSocket protocol (default port 8765)")
+    p.add_argument("--live-host", default="127.0.0.1", metavar="ADDR",
+                   help="address the live view binds to (default 127.0.0.1: this machine only)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below and docs/faults.md)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fault injector's RNGs (default 0)")
@@ -78,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-_OUTPUTS = ("--log", "--csv", "--plot", "--fault-events")
+_OUTPUTS = ("--log", "--csv", "--plot", "--fault-events", "--record")
 
 
 def _needs_vm(args: argparse.Namespace) -> bool:
@@ -190,6 +198,8 @@ def run(args: argparse.Namespace) -> int:
     for path in (args.log, args.csv, args.plot):
         if path is not None and path.is_dir():
             raise UsageError(f"{path} is a directory, expected a file name")
+    if args.record is not None and (args.record.suffix != ".mcap" or args.record.is_dir()):
+        raise UsageError(f"--record {args.record}: use an .mcap file name")
     if args.log is not None and args.log.suffix not in (".log", ".asc", ".blf"):
         raise UsageError(f"--log {args.log}: use a .log (candump), .asc or .blf file name")
     if args.faults is not None:
@@ -202,6 +212,10 @@ def run(args: argparse.Namespace) -> int:
         print(firmware_for(scenario_design(load_design(args.design), scenario(args.scenario))))
         return 0
     if _needs_vm(args):
+        if args.live is not None:
+            raise UsageError("--live inside the vcan guest would serve inside the guest (its port is not forwarded "
+                             "here): use it where the bus is (a kernel with CAN, a bench board), or run "
+                             "'twmr hil --live' inside hil/vm/run-in-guest.sh")  # fmt: skip
         if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
             # Build on the host: a compiler inside the emulated guest is slow.
             firmware_for(scenario_design(load_design(args.design), scenario(args.scenario)))
@@ -223,6 +237,9 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         events_path=args.fault_events,
         on_fault=args.on_fault,
+        record_path=args.record,
+        live_port=args.live,
+        live_host=args.live_host,
     )
     report = _report(res)
     if args.csv is not None:

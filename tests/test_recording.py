@@ -1,0 +1,252 @@
+"""MCAP recordings and the live Foxglove view, on synthetic runs fed through the Recorder's hooks (no bus needed).
+
+The vcan suite (tests/test_recording_vcan.py) records real HIL runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from twmr import protocol as proto
+from twmr.errors import UsageError
+from twmr.foxglove_layout import LAYOUT_PATH, layout_json
+from twmr.liveview import LiveView
+from twmr.recording import (
+    METADATA_RESULT,
+    METADATA_RUN,
+    TOPIC_EVENTS,
+    TOPIC_FRAMES,
+    TOPIC_MODE,
+    TOPIC_STATE,
+    Recorder,
+    all_schemas,
+    convert,
+    info,
+    iter_json,
+    read_frames,
+    read_sim,
+)
+
+TS_S = 0.005
+META = {"scenario": "case3-matched", "plant": "table-5.1", "ts_s": TS_S, "design_sha256": "ab" * 32, "seed": 3}
+
+
+def synthetic_run(rec: Recorder, steps: int = 200, *, fault_at: int | None = None) -> None:
+    """What the HIL loop does to a Recorder: frames through its FrameLog, a step per period, a mismatch event."""
+    codec = proto.protocol()
+    log = rec.frame_log("vcan0")
+    log.add(time.time(), proto.HOST_COMMAND_ID, codec.encode_command(0, proto.ModeRequest.ENABLE, 0, 0), False)
+    log.add(time.time(), proto.FW_STATUS_ID, codec.encode_status(0, proto.Mode.RUN, 0, 0, 0, 0), True)
+    xs = np.zeros((steps, 6))
+    refs = np.zeros((steps, 6))
+    for k in range(steps):
+        c = k % 15
+        log.add(time.time(), proto.SIM_CLOCK_ID, codec.encode_clock(c, k), False)
+        for fid, data in zip(proto.SENSOR_IDS, codec.encode_sensors(c, k, 2, 3, 4, 5, 6, 7), strict=True):
+            log.add(time.time(), fid, data, False)
+        log.add(time.time(), proto.TORQUE_COMMAND_ID, codec.encode_torque(c, c, 256, -256, k), True)
+        xs[k] = np.sin(k * TS_S) * np.arange(1, 7)
+        refs[k, 2] = 0.5
+        rec.step(k * TS_S, xs[k], (1.0, -1.0), (1.0, -1.0), (0.01 * k, -0.01 * k), None, refs[k])
+        if k == steps // 2:
+            rec.event(k * TS_S, "mismatch", f"step {k}: expected 00, got 01")
+        if fault_at == k:
+            log.add(
+                time.time(),
+                proto.FW_STATUS_ID,
+                codec.encode_status(1, proto.Mode.FAULT, proto.Fault.TILT_LIMIT, k, 0, 0),
+                True,
+            )
+    log.add(time.time(), proto.HOST_COMMAND_ID, codec.encode_command(1, proto.ModeRequest.DISABLE, 0, 0), False)
+    log.add(time.time(), proto.FW_STATUS_ID, codec.encode_status(2, proto.Mode.IDLE, 0, 0, 0, 0), True)
+    log.add(time.time(), proto.FW_REJECTS_ID, codec.encode_rejects(3, (0, 0, 2, 0, 0, 0)), True)
+    if rec.path is not None:
+        log.write(rec.path.with_suffix(".log"))
+
+
+@pytest.fixture
+def recording(tmp_path: Path) -> Path:
+    path = tmp_path / "run.mcap"
+    rec = Recorder(path, META)
+    synthetic_run(rec, fault_at=150)
+    rec.close(result={"steps": 200, "mismatches": 1})
+    return path
+
+
+def test_every_channel_has_a_jsonschema_and_the_run_metadata_is_recorded(recording: Path) -> None:
+    from mcap.reader import make_reader
+
+    with recording.open("rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "json"
+            schema = summary.schemas[ch.schema_id]
+            assert schema.encoding == "jsonschema" and json.loads(schema.data)["type"] == "object", ch.topic
+    rec = info(recording)
+    assert set(rec.schemas) == set(all_schemas(proto.protocol()))
+    assert rec.schemas[TOPIC_EVENTS] == "foxglove.Log"
+    run = rec.metadata[METADATA_RUN]
+    assert run["scenario"] == "case3-matched" and run["ts_s"] == "0.005" and run["seed"] == "3"
+    assert run["design_sha256"] == "ab" * 32 and run["twmr_version"]
+    assert rec.metadata[METADATA_RESULT]["mismatches"] == "1"
+
+
+def test_frame_counts_equal_the_candump_logs_and_frames_read_back_byte_for_byte(recording: Path) -> None:
+    logged = list(can.LogReader(str(recording.with_suffix(".log"))))
+    got = list(read_frames(recording))
+    assert info(recording).counts[TOPIC_FRAMES] == len(logged) == len(got) == 2 + 200 * 5 + 4
+    for a, b in zip(logged, got, strict=True):
+        assert (a.arbitration_id, bytes(a.data), a.is_rx) == (b.arbitration_id, bytes(b.data), b.is_rx)
+        assert b.timestamp == pytest.approx(a.timestamp, abs=1e-6)
+    per_message = info(recording).counts
+    assert per_message["/can/Imu"] == per_message["/can/TorqueCommand"] == 200
+
+
+def test_timestamps_are_monotonic_per_channel_and_on_the_simulated_timeline(recording: Path) -> None:
+    last: dict[str, int] = {}
+    for topic, log_ns, _pub, _m in iter_json(recording):
+        assert log_ns >= last.get(topic, 0), topic
+        last[topic] = log_ns
+    states = [(lt, m) for _t, lt, _p, m in iter_json(recording, [TOPIC_STATE])]
+    t0 = states[0][0]
+    assert [round((lt - t0) * 1e-9, 6) for lt, _ in states[:3]] == [0.0, 0.005, 0.01]
+    assert [m["t_s"] for _, m in states[:3]] == [0.0, 0.005, 0.01]
+
+
+def test_mode_changes_faults_rejections_and_mismatches_are_events(recording: Path) -> None:
+    msgs = [m["message"] for _t, _l, _p, m in iter_json(recording, [TOPIC_EVENTS])]
+    assert "request: host requests ENABLE" in msgs and "request: host requests DISABLE" in msgs
+    assert "mode: firmware mode RUN" in msgs and "mode: firmware mode FAULT" in msgs
+    assert "fault: firmware fault TILT_LIMIT" in msgs
+    assert any(m.startswith("mismatch: step 100") for m in msgs)
+    assert any(m.startswith("rejection: firmware rejected frames: BadCrc 2") for m in msgs)
+    modes = [m["mode_name"] for _t, _l, _p, m in iter_json(recording, [TOPIC_MODE])]
+    assert modes == ["RUN", "FAULT", "IDLE"]
+
+
+def test_the_recorded_trajectory_reads_back_for_the_metric_tables(recording: Path) -> None:
+    sim = read_sim(recording)
+    assert sim.scenario == "case3-matched" and sim.x.shape == (200, 6)
+    np.testing.assert_allclose(sim.x[10], np.sin(10 * TS_S) * np.arange(1, 7))
+    assert sim.x_ref[0, 2] == 0.5 and sim.u[0].tolist() == [1.0, -1.0]
+
+
+def test_a_frame_log_converts_to_mcap_with_the_same_frames(recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "converted.mcap"
+    n = convert(recording.with_suffix(".log"), out)
+    assert n == info(recording).counts[TOPIC_FRAMES] == info(out).counts[TOPIC_FRAMES]
+    assert [bytes(m.data) for m in read_frames(out)] == [bytes(m.data) for m in read_frames(recording)]
+    assert info(out).counts[TOPIC_STATE] == 0
+    with pytest.raises(UsageError, match="no plant state"):
+        read_sim(out)
+
+
+def test_a_recording_must_be_an_mcap_file(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match=r"\.mcap"):
+        Recorder(tmp_path / "run.log", META)
+    with pytest.raises(UsageError, match="not an MCAP file"):
+        (tmp_path / "bad.mcap").write_bytes(b"not mcap")
+        info(tmp_path / "bad.mcap")
+
+
+def test_an_error_that_ends_the_run_is_a_fatal_event_and_the_file_is_still_written(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "r.mcap", META)
+    synthetic_run(rec, steps=5)
+    rec.close(RuntimeError("timeout: no TorqueCommand for step 5"))
+    logs = [m for _t, _l, _p, m in iter_json(tmp_path / "r.mcap", [TOPIC_EVENTS])]
+    assert logs[-1]["level"] == 5 and "timeout" in logs[-1]["message"]
+
+
+def test_the_shipped_foxglove_layout_is_the_generated_one_and_uses_recorded_topics() -> None:
+    assert LAYOUT_PATH.read_text() == layout_json(), "regenerate: python -m twmr.foxglove_layout > " + str(LAYOUT_PATH)
+    topics = set(all_schemas(proto.protocol()))
+    text = LAYOUT_PATH.read_text()
+    used = {v.split(".")[0] for v in _values(json.loads(text))}
+    assert used and used <= topics, used - topics
+
+
+def _values(node: object) -> list[str]:
+    if isinstance(node, dict):
+        out = [node["value"]] if isinstance(node.get("value"), str) else []
+        return out + [v for x in node.values() for v in _values(x)]
+    if isinstance(node, list):
+        return [v for x in node for v in _values(x)]
+    return []
+
+
+# ------------------------------------------------------------------------ live view ----
+def test_a_full_live_queue_drops_records_instead_of_blocking() -> None:
+    lv = LiveView(0, queue_size=10, period_s=3600, announce=False)  # the publisher never drains during the test
+    try:
+        t0 = time.perf_counter()
+        for k in range(10_000):
+            lv.step((k * TS_S, (0,) * 6, (0, 0), (0, 0), (0, 0), None, (0,) * 6))
+        dt = time.perf_counter() - t0
+        assert len(lv.queue) == 10 and lv.dropped == 10_000 - 10
+        assert dt < 1.0  # 10^4 hooks: a bounded append each, never a wait
+    finally:
+        lv.close()
+
+
+#: The Foxglove WebSocket protocol's names: foxglove-sdk >= 0.x servers (and foxglove_bridge 3) speak it as
+#: "foxglove.sdk.v1", the same protocol as "foxglove.websocket.v1" renamed; a client offers both.
+SUBPROTOCOLS: list = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+
+
+async def _watch(port: int, topics: set[str], want: int) -> tuple[dict[str, dict], dict[str, list[dict]]]:
+    """A Foxglove WebSocket client: read the advertisement, subscribe to ``topics``, collect ``want`` messages."""
+    import websockets
+
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS) as ws:
+        assert ws.subprotocol in SUBPROTOCOLS
+        channels: dict[str, dict] = {}
+        got: dict[str, list[dict]] = {t: [] for t in topics}
+        by_sub: dict[int, str] = {}
+        async with asyncio.timeout(30):
+            while not topics <= set(channels):
+                msg = await ws.recv()
+                if isinstance(msg, str) and json.loads(msg)["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in json.loads(msg)["channels"]})
+            subs = [{"id": i, "channelId": channels[t]["id"]} for i, t in enumerate(sorted(topics))]
+            by_sub = {s["id"]: t for s, t in zip(subs, sorted(topics), strict=True)}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            while sum(len(v) for v in got.values()) < want or not all(got.values()):
+                msg = await ws.recv()
+                if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData: op, subscription id, log time, payload
+                    sub_id, _log_ns = struct.unpack_from("<IQ", msg, 1)
+                    got[by_sub[sub_id]].append(json.loads(msg[13:]))
+        return channels, got
+
+
+def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> None:
+    lv = LiveView(0, announce=False)
+    rec = Recorder(None, META, sinks=[lv])
+    stop = threading.Event()
+
+    def feed() -> None:  # the loop: a synthetic run, again and again, until the client has seen enough
+        while not stop.is_set():
+            synthetic_run(rec, steps=50)
+            time.sleep(0.01)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        channels, got = asyncio.run(_watch(lv.port, {TOPIC_STATE, TOPIC_FRAMES, TOPIC_EVENTS}, 50))
+    finally:
+        stop.set()
+        feeder.join(10)
+        rec.close()
+    assert set(channels) == set(all_schemas(proto.protocol()))
+    assert channels[TOPIC_EVENTS]["schemaName"] == "foxglove.Log" and channels[TOPIC_STATE]["encoding"] == "json"
+    assert {"t_s", "tilt_rad"} <= set(got[TOPIC_STATE][0]) and got[TOPIC_FRAMES][0]["direction"] in ("tx", "rx")
+    assert lv.published >= 50
