@@ -93,7 +93,9 @@ def test_every_channel_has_a_jsonschema_and_the_run_metadata_is_recorded(recordi
             schema = summary.schemas[ch.schema_id]
             assert schema.encoding == "jsonschema" and json.loads(schema.data)["type"] == "object", ch.topic
     rec = info(recording)
-    assert set(rec.schemas) == set(all_schemas(proto.protocol()))
+    # A channel is written when its first message is (FwTelemetry: none in a run without telemetry).
+    assert {TOPIC_FRAMES, TOPIC_STATE, TOPIC_EVENTS, TOPIC_MODE, "/can/Imu"} <= set(rec.schemas)
+    assert set(rec.schemas) <= set(all_schemas(proto.protocol()))
     assert rec.schemas[TOPIC_EVENTS] == "foxglove.Log"
     run = rec.metadata[METADATA_RUN]
     assert run["scenario"] == "case3-matched" and run["ts_s"] == "0.005" and run["seed"] == "3"
@@ -146,7 +148,7 @@ def test_a_frame_log_converts_to_mcap_with_the_same_frames(recording: Path, tmp_
     n = convert(recording.with_suffix(".log"), out)
     assert n == info(recording).counts[TOPIC_FRAMES] == info(out).counts[TOPIC_FRAMES]
     assert [bytes(m.data) for m in read_frames(out)] == [bytes(m.data) for m in read_frames(recording)]
-    assert info(out).counts[TOPIC_STATE] == 0
+    assert info(out).counts.get(TOPIC_STATE, 0) == 0
     with pytest.raises(UsageError, match="no plant state"):
         read_sim(out)
 

@@ -56,7 +56,9 @@ class LiveView(Sink):
 
         self.ctx = foxglove.Context()
         try:
-            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx)
+            self.server = foxglove.start_server(
+                name=name, host=host, port=port, context=self.ctx, capabilities=[foxglove.Capability.Time]
+            )
         except Exception as exc:  # the SDK raises its own error type on a busy port or a bad address
             raise UsageError(f"cannot serve the live view on {host}:{port}: {exc}") from exc
         self.host = host

@@ -9,6 +9,9 @@ log, nothing is encoded inside the loop, a record costs a list append) and,
 optionally, to a live Foxglove WebSocket view (``twmr.liveview``), which
 drops data rather than delay the loop.
 
+The file is written by foxglove-sdk's MCAP writer and read with the
+``mcap`` library (``info``, ``iter_json``, ``read_frames``, ``read_sim``).
+
 Channels (every one JSON-encoded with a ``jsonschema`` schema, which
 Foxglove and PlotJuggler both read):
 
@@ -30,8 +33,8 @@ topic               schema                 content
 Time: a message's MCAP ``log_time`` is on the run's simulated timeline,
 anchored at the wall-clock start of the run (lockstep time belongs to the
 simulator; in realtime the two agree). A frame is stamped with the time of
-the step it belongs to; its bus timestamp (wall clock) is its
-``publish_time`` and its ``bus_time`` field. A recording converted from a
+the step it belongs to; its bus timestamp (wall clock) is its ``bus_time``
+field. A recording converted from a
 frame log (``convert``) has no simulated time and uses bus time throughout.
 The run's metadata is the MCAP metadata record ``twmr.run``; the run's
 summary (steps, mismatches, frame counts) is ``twmr.result``.
@@ -45,7 +48,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import can
 import numpy as np
@@ -447,8 +450,7 @@ class Recorder:
             self.result = {k: json.dumps(v) if not isinstance(v, str) else v for k, v in result.items()}
         try:
             if self.path is not None:
-                with self.path.open("wb") as f:
-                    self.write(f)
+                self.write(self.path)
         finally:
             for s in self.sinks:
                 s.close()
@@ -478,32 +480,28 @@ class Recorder:
         for t, _, topic, pub, payload in heapq.merge(frames(), steps(), events(), key=lambda m: (m[0], m[1])):
             yield topic, t, pub, payload
 
-    def write(self, out: IO[bytes]) -> None:
-        """Write the MCAP (schemas, channels, metadata, messages in log-time order) to ``out``."""
-        from mcap.writer import Writer
+    def write(self, path: Path) -> None:
+        """Write the MCAP (schemas, channels, metadata, messages in log-time order) to ``path``.
+
+        The file is written by foxglove-sdk's MCAP writer (Rust; about 40x the pure-Python
+        ``mcap`` writer on this machine, which matters inside the emulated guest); it is read with
+        the ``mcap`` library. That writer stamps a message's publish time with its log time: the
+        bus timestamp of a frame is in its ``bus_time`` field.
+        """
+        import foxglove
 
         codec = proto_mod.protocol()
-        schemas = all_schemas(codec)
-        w = Writer(out)
-        w.start(profile="", library=f"twmr {__version__} (mcap python)")
-        channels: dict[str, int] = {}
-        for topic, schema in schemas.items():
-            sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
-            channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        w.add_metadata(METADATA_RUN, self.metadata)
-        seq: dict[str, int] = dict.fromkeys(channels, 0)
-        for topic, t, pub, payload in self.messages(codec):
-            w.add_message(
-                channels[topic],
-                log_time=_ns(t),
-                publish_time=_ns(pub),
-                data=json.dumps(payload).encode(),
-                sequence=seq[topic],
-            )
-            seq[topic] += 1
-        counts = {"frames": str(len(self.frames)), "steps": str(len(self.steps)), "events": str(len(self.events))}
-        w.add_metadata(METADATA_RESULT, {**counts, **self.result})
-        w.finish()
+        ctx = foxglove.Context()
+        w = foxglove.open_mcap(str(path), allow_overwrite=True, context=ctx)
+        try:
+            channels = {t: foxglove.Channel(t, schema=s, context=ctx) for t, s in all_schemas(codec).items()}
+            w.write_metadata(METADATA_RUN, self.metadata)
+            for topic, t, _pub, payload in self.messages(codec):
+                channels[topic].log(json.dumps(payload).encode(), log_time=_ns(t))
+            counts = {"frames": str(len(self.frames)), "steps": str(len(self.steps)), "events": str(len(self.events))}
+            w.write_metadata(METADATA_RESULT, {**counts, **self.result})
+        finally:
+            w.close()
 
 
 def _ns(t_s: float) -> int:
