@@ -88,7 +88,8 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path) ->
         kw["live_port"] = port
         sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), str(tmp / "sub.json")])
     t0 = time.monotonic()
-    res = run_hil(scenario, channel=channel, duration_s=duration_s, **kw)  # type: ignore[arg-type]
+    # A generous step timeout: the emulated guest on a shared, loaded host can stall for over a second.
+    res = run_hil(scenario, channel=channel, duration_s=duration_s, timeout_s=10.0, **kw)  # type: ignore[arg-type]
     total = time.monotonic() - t0
     out = {"steps_per_s": res.steps / res.wall_s, "wall_s": res.wall_s, "total_s": total, "mismatches": res.mismatches}
     if sub is not None:

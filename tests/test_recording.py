@@ -252,3 +252,17 @@ def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> N
     assert channels[TOPIC_EVENTS]["schemaName"] == "foxglove.Log" and channels[TOPIC_STATE]["encoding"] == "json"
     assert {"t_s", "tilt_rad"} <= set(got[TOPIC_STATE][0]) and got[TOPIC_FRAMES][0]["direction"] in ("tx", "rx")
     assert lv.published >= 50
+
+
+def test_twmr_convert_and_replay_read_recordings(recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from twmr.cli import main
+
+    out = tmp_path / "c.mcap"
+    assert main(["convert", str(recording.with_suffix(".log")), str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == info(recording).counts[TOPIC_FRAMES]
+    assert main(["convert", str(recording.with_suffix(".log")), str(tmp_path / "c.txt")]) == 2
+    assert "must be an .mcap" in capsys.readouterr().err
+    main(["replay", str(recording), "--json"])  # synthetic torques: mismatches expected, the metrics are the point
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["frames"] == info(recording).counts[TOPIC_FRAMES]
+    assert set(rep["metrics"]["states"]) >= {"tilt", "position", "yaw"}
