@@ -254,7 +254,9 @@ def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> N
     assert lv.published >= 50
 
 
-def test_twmr_convert_and_replay_read_recordings(recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_twmr_convert_and_replay_read_recordings(
+    recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     from twmr.cli import main
 
     out = tmp_path / "c.mcap"
