@@ -37,8 +37,10 @@ from twmr import vm  # noqa: E402
 
 SUBSCRIBER = r"""
 import asyncio, json, sys, websockets
+print("ready", flush=True)
 async def main(port, out):
     n = 0
+    ws = None
     for _ in range(600):
         try:
             ws = await websockets.connect(f"ws://127.0.0.1:{port}",
@@ -59,6 +61,8 @@ async def main(port, out):
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
                 elif msg[0] == 1:
                     n += 1
+                    if n % 500 == 0:
+                        open(out, "w").write(json.dumps({"messages": n, "channels": len(subs)}))
         except websockets.ConnectionClosed:
             pass
     open(out, "w").write(json.dumps({"messages": n, "channels": len(subs)}))
@@ -86,15 +90,24 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path) ->
     elif kind == "live":
         port = _free_port()
         kw["live_port"] = port
-        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), str(tmp / "sub.json")])
+        (tmp / "sub.json").unlink(missing_ok=True)
+        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), str(tmp / "sub.json")],
+                               stdout=subprocess.PIPE, text=True)  # fmt: skip
+        assert sub.stdout is not None
+        sub.stdout.readline()  # its imports are done: it connects as soon as the server listens
     t0 = time.monotonic()
     # A generous step timeout: the emulated guest on a shared, loaded host can stall for over a second.
     res = run_hil(scenario, channel=channel, duration_s=duration_s, timeout_s=10.0, **kw)  # type: ignore[arg-type]
     total = time.monotonic() - t0
     out = {"steps_per_s": res.steps / res.wall_s, "wall_s": res.wall_s, "total_s": total, "mismatches": res.mismatches}
     if sub is not None:
-        sub.wait(60)
-        out.update(json.loads((tmp / "sub.json").read_text()))
+        try:
+            sub.wait(20)
+        except subprocess.TimeoutExpired:
+            sub.kill()
+            sub.wait()
+        f = tmp / "sub.json"
+        out.update(json.loads(f.read_text()) if f.exists() else {"messages": 0})
     if kind == "record":
         out["mcap_bytes"] = (tmp / "bench.mcap").stat().st_size
     return out

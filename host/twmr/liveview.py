@@ -8,7 +8,9 @@ slow or absent viewer can never block a step. A publisher thread wakes every
 writer (same topics, same schemas, same payloads) and hands them to the
 SDK's channels, whose server itself drops the oldest message per client
 when a client's backlog fills. When no client is subscribed, the thread
-discards the records without decoding them.
+discards the records without decoding them, and it publishes at most
+``max_rate_hz`` steps (and frames per CAN ID) per simulated second: the
+full-rate record is the MCAP file's job.
 
 The server binds to 127.0.0.1 unless told otherwise; ``url`` is the
 Foxglove app link for it. Inside the vcan guest the server runs inside the
@@ -40,6 +42,10 @@ class LiveView(Sink):
     name : the server name Foxglove shows.
     queue_size : records held for the publisher before new ones are dropped.
     period_s : how often the publisher drains the queue.
+    max_rate_hz : the most steps, and frames per CAN ID, published per simulated second; the rest are
+        dropped before they are decoded (a viewer needs no more, and decoding every record in the
+        publisher thread would take the loop's CPU: measured in bench/bench_recording.py). Events,
+        HostCommand, FwStatus and FwRejects frames (the mode timeline, faults, rejections) always go.
     """
 
     def __init__(
@@ -49,7 +55,8 @@ class LiveView(Sink):
         *,
         name: str = "twmr",
         queue_size: int = 8192,
-        period_s: float = 0.02,
+        period_s: float = 0.05,
+        max_rate_hz: float = 20.0,
         announce: bool = True,
     ) -> None:
         import foxglove
@@ -72,6 +79,9 @@ class LiveView(Sink):
         self.queue_size = queue_size
         self.period_s = period_s
         self.dropped = 0
+        self.min_dt_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
+        self._last_t: dict[object, float] = {}
+        self._always = {proto_mod.HOST_COMMAND_ID, proto_mod.FW_STATUS_ID, proto_mod.FW_REJECTS_ID}
         self.published = 0
         self._last_ns = 0
         self._stop = threading.Event()
@@ -109,14 +119,26 @@ class LiveView(Sink):
     def _subscribed(self) -> bool:
         return any(ch.has_sinks() for ch in self.channels.values())
 
+    def _due(self, key: object, t: float) -> bool:
+        """Rate limit: is a record of ``key`` at simulated time ``t`` due (``max_rate_hz``)?"""
+        last = self._last_t.get(key)
+        if last is not None and 0 <= t - last < self.min_dt_s:
+            return False
+        self._last_t[key] = t
+        return True
+
     def _publish(self, item: tuple[str, Any]) -> None:
         kind, rec = item
         if kind == "f":
             t_sim, bus, fid, data, is_rx = rec
             t = bus - self.t0_s if t_sim is None else t_sim
+            if fid not in self._always and not self._due(fid, t):
+                return
             msgs = self.decoder.frame(t, bus, fid, data, is_rx)
         elif kind == "s":
             t = rec[0]
+            if not self._due("step", t):
+                return
             msgs = self.decoder.step(rec)
         else:
             t = rec[0]
