@@ -529,9 +529,10 @@ def run_hil(
                 us[k] = u_held
                 ss[k] = r.twin.out.s_raw
                 if rec is not None:
+                    s_tw = r.twin.out.s_raw
                     rec.step(t_sim, xs[k], (tq_exp[0] * TORQUE_LSB_NM, tq_exp[1] * TORQUE_LSB_NM), u_held,
-                             ss[k] * s_scale, (r.s_raw[0] * s_wire, r.s_raw[1] * s_wire) if telemetry else None,
-                             refs[k])  # fmt: skip
+                             (s_tw[0] * s_scale, s_tw[1] * s_scale),
+                             (r.s_raw[0] * s_wire, r.s_raw[1] * s_wire) if telemetry else None, refs[k])  # fmt: skip
                 steps = k + 1
                 if bar is not None:
                     bar.update(1)

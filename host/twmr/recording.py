@@ -399,6 +399,8 @@ class Recorder:
         self.events: list[tuple[float, str, str]] = []
         self.result: dict[str, str] = {}
         self._t_frame = 0.0  # simulated time of the step in progress
+        self._log: FrameLog | None = None  # frames kept by the run's FrameLog (frame_log without sinks)
+        self._marks: list[int] = []  # len(self._log.records) at each step
         self.closed = False
 
     # ------------------------------------------------------------------ hooks ----
@@ -426,6 +428,8 @@ class Recorder:
         rec = (t_s, x, torque_twin, torque_fw, s_twin, s_fw, refs)
         self.steps.append(rec)
         self._t_frame = t_s + self.ts_s
+        if self._log is not None:
+            self._marks.append(len(self._log.records))
         for s in self.sinks:
             s.step(rec)
 
@@ -436,8 +440,29 @@ class Recorder:
             s.event(t_s, kind, detail)
 
     def frame_log(self, channel: str) -> FrameLog:
-        """A ``FrameLog`` that also hands every frame to this recorder (the one hook for all frames)."""
-        return _TeeFrameLog(channel, self.frame)
+        """The run's ``FrameLog``, whose frames this recorder records (the one hook for all frames).
+
+        Without live sinks the recorder reads the log's own records at the end (and marks at each
+        ``step`` where its frames end), so a frame costs the loop nothing more than the log does; with
+        a live sink the log also hands each frame to ``frame`` as it comes.
+        """
+        if self.sinks:
+            return _TeeFrameLog(channel, self.frame)
+        self._log = FrameLog(channel)
+        return self._log
+
+    def all_frames(self) -> list[_FrameRec]:
+        """Every recorded frame: (simulated time of its step or None, bus time, ID, data, is_rx)."""
+        if self._log is None:
+            return self.frames
+        out: list[_FrameRec] = list(self.frames)
+        marks, steps, j, t = self._marks, self.steps, 0, 0.0
+        for i, (bus, fid, data, is_rx) in enumerate(self._log.records):
+            while j < len(marks) and marks[j] <= i:
+                t = steps[j][0] + self.ts_s
+                j += 1
+            out.append((t if self.sim_time else None, bus, fid, data, is_rx))
+        return out
 
     def close(self, error: BaseException | None = None, result: Mapping[str, object] | None = None) -> None:
         """End the run: an ``error`` that ended it becomes a FATAL event; write the MCAP; stop the sinks."""
@@ -462,7 +487,7 @@ class Recorder:
         dec = Decoder(codec or proto_mod.protocol(), t0)
 
         def frames() -> Iterator[tuple[float, int, str, float, dict]]:
-            for t_sim, bus, fid, data, is_rx in self.frames:
+            for t_sim, bus, fid, data, is_rx in self.all_frames():
                 t = bus if t_sim is None else t_sim
                 for topic, payload in dec.frame(t, bus, fid, data, is_rx):
                     yield (t0 + t, 0, topic, bus, payload)
@@ -498,7 +523,11 @@ class Recorder:
             w.write_metadata(METADATA_RUN, self.metadata)
             for topic, t, _pub, payload in self.messages(codec):
                 channels[topic].log(json.dumps(payload).encode(), log_time=_ns(t))
-            counts = {"frames": str(len(self.frames)), "steps": str(len(self.steps)), "events": str(len(self.events))}
+            counts = {
+                "frames": str(len(self.all_frames())),
+                "steps": str(len(self.steps)),
+                "events": str(len(self.events)),
+            }
             w.write_metadata(METADATA_RESULT, {**counts, **self.result})
         finally:
             w.close()
