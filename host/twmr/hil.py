@@ -54,12 +54,13 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -75,9 +76,12 @@ from .hostside import Actuator, FaultReport, HostReceiver
 from .model import FloatArray, Plant, plant
 from .sampled import SampledLoop
 from .scenarios import Scenario, scenario
-from .sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M
+from .sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, TORQUE_LSB_NM
 from .simulate import SimResult
 from .transport import Frame, FrameLog, Transport, open_transport
+
+if TYPE_CHECKING:
+    from .recording import Recorder
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_FIRMWARE = REPO_ROOT / "build" / "twmr-fw-linux"
@@ -828,6 +832,32 @@ def _crc_ok(codec: proto_mod.TwmrProtocol, f: Frame) -> bool:
     return True
 
 
+def _recording_hook(rec: Recorder, fx: FixedPointDesign,
+                    then: Callable[[HilLoop, int, float], None] | None) -> Callable[[HilLoop, int, float], None]:
+    """The loop's per-step hook that records a step (plant state, twin vs firmware torque, s) and new mismatches."""
+    s_scale = 2.0 ** -float(fx.s_frac)
+    seen = [0, 0]  # mismatches, deadline misses already recorded
+
+    def hook(hl: HilLoop, k: int, t_s: float) -> None:
+        twin = hl.model.last_torque_raw
+        s_raw = hl.ss[k]
+        rec.step(t_s, [float(v) for v in hl.xs[k]], (twin[0] * TORQUE_LSB_NM, twin[1] * TORQUE_LSB_NM),
+                 (float(hl.us[k][0]), float(hl.us[k][1])), (float(s_raw[0]) * s_scale, float(s_raw[1]) * s_scale),
+                 None, [float(v) for v in hl.refs[k]])  # fmt: skip
+        if hl.n_mismatch > seen[0]:
+            last = hl.mismatches[-1] if hl.mismatches else None
+            detail = f"step {k}: expected {last.expected}, got {last.received}" if last else f"step {k}"
+            rec.event(t_s, "mismatch", f"{hl.n_mismatch - seen[0]} new: {detail}")
+            seen[0] = hl.n_mismatch
+        if hl.misses > seen[1]:
+            rec.event(t_s, "deadline_miss", f"step {k}: no TorqueCommand within Ts, torque held")
+            seen[1] = hl.misses
+        if then is not None:
+            then(hl, k, t_s)
+
+    return hook
+
+
 def sidecar_path(log_path: Path) -> Path:
     """Where the sidecar of ``log_path`` lives: ``frames.log`` -> ``frames.log.json``."""
     return log_path.with_name(log_path.name + SIDECAR_SUFFIX)
@@ -862,6 +892,9 @@ def run_hil(
     on_fault: OnFault | None = None,
     on_step: Callable[[HilLoop, int, float], None] | None = None,
     sample: Path | str | None = None,
+    record_path: Path | None = None,
+    live_port: int | None = None,
+    live_host: str = "127.0.0.1",
 ) -> HilResult:
     """Run ``scenario_name`` with the firmware in the loop (the one loop: module docstring).
 
@@ -894,6 +927,8 @@ def run_hil(
     on_step : ``on_step(loop, k, t_s)`` after every step (a recorder's hook; ``HilLoop``).
     sample : a ``twmr montecarlo`` sample file (``twmr.mcsample``): the simulated robot's
         parameters, matched disturbance and IMU biases of that Monte Carlo run.
+    record_path : an MCAP recording of the run (``twmr.recording``); None for none.
+    live_port, live_host : serve the run live to Foxglove (``twmr.liveview``) on this port (0: any free one).
     """
     if mode not in ("lockstep", "realtime"):
         raise UsageError(f"unknown HIL mode {mode!r}; known: lockstep, realtime")
@@ -936,8 +971,23 @@ def run_hil(
         firsts = [it.start_s for it in spec.items if it.kind != "restart" and watched & set(it.targets)]
         firsts += [t for t, _ in spec.restarts]
         report.first_fault_t_s = min(firsts) if firsts else None
-    log = FrameLog(channel)
-    bus = open_transport(interface, channel, log, fast=fast)  # raises before anything is written
+    rec = None
+    if record_path is not None or live_port is not None:
+        from .liveview import open_recorder  # only recorded runs pay for mcap and foxglove-sdk
+
+        rec = open_recorder(record_path, live_port, live_host, scenario=scen.name, plant=pl.name, mode=mode,
+                            design_sha256=df.sha256(), ts_s=df.ts_s, faults=str(spec) if spec is not None else None,
+                            seed=seed, interface=interface, channel=channel,
+                            firmware=fw.name if fw is not None else "external")  # fmt: skip
+        if rec is not None:
+            on_step = _recording_hook(rec, fx, on_step)
+    log = FrameLog(channel) if rec is None else rec.frame_log(channel)
+    try:
+        bus = open_transport(interface, channel, log, fast=fast)  # raises before anything is written
+    except BaseException:
+        if rec is not None:
+            rec.close()
+        raise
     hl: HilLoop | None = None
     try:
         if spec is not None:
@@ -965,4 +1015,7 @@ def run_hil(
                 "firmware": fw.name if fw is not None else None, "clock": "can" if hl is not None and hl.sim_clock
                 else "firmware", "duration_s": duration_s,
             })  # fmt: skip
+        if rec is not None:
+            done = {"steps": hl.steps, "mismatches": hl.n_mismatch, "deadline_misses": hl.misses} if hl else {}
+            rec.close(sys.exc_info()[1], done)
     return hl.result(pl=pl, interface=interface, channel=channel, log_path=log_path)

@@ -118,6 +118,8 @@ def _sniff(path: Path) -> str:
         return "empty"
     if head.startswith(b"LOGG"):
         return "blf"
+    if head.startswith(b"\x89MCAP"):
+        return "mcap"
     text = head.decode("latin-1")
     first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     if first.lower().startswith("date ") or first.lower().startswith("base "):
@@ -162,13 +164,25 @@ def _blf_frames(path: Path) -> Iterator[LoggedFrame]:
         reader.stop()
 
 
-#: The log readers by suffix (a recorder adds its format here, e.g. ``.mcap``).
+def _mcap_frames(path: Path) -> Iterator[LoggedFrame]:
+    from .recording import read_frames as read_mcap  # mcap is imported only when a recording is read
+
+    i = 0
+    try:
+        for i, msg in enumerate(read_mcap(path), start=1):
+            yield _logged(i, msg)
+    except Exception as exc:  # the mcap reader raises what its record parser raises
+        raise ReplayError(f"{path}: message {i}: cannot read the recording ({exc})") from None
+
+
+#: The log readers by suffix.
 READERS: dict[str, Any] = {
     ".log": lambda p: _text_frames(p, can.CanutilsLogReader),
     ".asc": lambda p: _text_frames(p, can.ASCReader),
     ".blf": _blf_frames,
+    ".mcap": _mcap_frames,
 }
-_CONTENT = {".log": "log", ".asc": "asc", ".blf": "blf"}
+_CONTENT = {".log": "log", ".asc": "asc", ".blf": "blf", ".mcap": "mcap"}
 
 
 def read_frames(path: Path) -> list[LoggedFrame]:
@@ -189,7 +203,16 @@ def read_frames(path: Path) -> list[LoggedFrame]:
 
 
 def read_sidecar(log_path: Path) -> dict[str, Any] | None:
-    """The sidecar of ``log_path`` (``<log>.json``), or None when there is none."""
+    """The sidecar of ``log_path`` (``<log>.json``; a recording's run metadata), or None when there is none."""
+    if log_path.suffix.lower() == ".mcap":
+        from .recording import METADATA_RUN, info
+
+        try:
+            run = info(log_path).metadata.get(METADATA_RUN)
+        except Exception as exc:  # the mcap reader raises what its record parser raises
+            raise ReplayError(f"{log_path}: cannot read the recording's metadata ({exc})") from None
+        # MCAP metadata is text: "" stands for None (twmr.recording)
+        return None if not run else {k: (v if v != "" else None) for k, v in run.items()}
     p = log_path.with_name(log_path.name + SIDECAR_SUFFIX)
     if not p.is_file():
         return None

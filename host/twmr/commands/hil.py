@@ -54,6 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "  twmr hil case1-tilt-large --mode realtime --json\n"
             "  twmr hil case3-matched --interface socketcan --channel can0 --no-firmware   # a real board\n"
             "  twmr hil case3-matched --interface slcan --channel /dev/ttyACM0 --bitrate 500000 --no-firmware\n"
+            "  twmr hil case3-matched --record out/run.mcap   # open in Foxglove / PlotJuggler\n"
+            "  twmr hil case3-matched --mode realtime --live   # watch it: Foxglove, ws://127.0.0.1:8765\n"
             "  twmr hil case3-matched --duration 3 --faults drop=0.01,burst=40ms@2s --seed 7 --log out/f.log\n\n"
             "faults (docs/faults.md): --faults SPEC injects them between the host and the bus (lockstep only);\n"
             "the firmware model then predicts every frame the firmware sends, and the report counts what\n"
@@ -83,6 +85,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", type=Path, help="frame log: .log (candump), .asc or .blf")
     p.add_argument("--csv", type=Path, help="CSV of plant states, torques, sliding variables")
     p.add_argument("--plot", type=Path, help="PNG of the responses, torques and sliding variables")
+    p.add_argument("--record", type=Path, metavar="F.mcap",
+                   help="MCAP recording for Foxglove/PlotJuggler: frames, signals, state, torques, s, events")
+    p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the run live over the Foxglove WebSocket protocol (default port 8765)")
+    p.add_argument("--live-host", default="127.0.0.1", metavar="ADDR",
+                   help="address the live view binds to (default 127.0.0.1: this machine only)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below and docs/faults.md)")
     p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
@@ -101,7 +109,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-_OUTPUTS = ("--log", "--csv", "--plot", "--fault-events")
+_OUTPUTS = ("--log", "--csv", "--plot", "--fault-events", "--record")
 
 
 def _needs_vm(args: argparse.Namespace) -> bool:
@@ -227,7 +235,7 @@ def check_outputs(args: argparse.Namespace) -> None:
     from ..plots import FORMATS
 
     for option, suffixes in (("--log", LOG_SUFFIXES), ("--csv", (".csv",)), ("--plot", FORMATS),
-                             ("--fault-events", (".jsonl", ".json"))):  # fmt: skip
+                             ("--fault-events", (".jsonl", ".json")), ("--record", (".mcap",))):  # fmt: skip
         path = getattr(args, option[2:].replace("-", "_"))
         if path is not None:
             check_output_file(option, path, suffixes)
@@ -263,6 +271,10 @@ def run(args: argparse.Namespace) -> int:
         print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
     if _needs_vm(args):
+        if args.live is not None:
+            raise UsageError("--live inside the vcan guest would serve inside the guest (its port is not forwarded "
+                             "here): use it where the bus is (a kernel with CAN, a bench board), or run "
+                             "'twmr hil --live' inside hil/vm/run-in-guest.sh")  # fmt: skip
         if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
             # Build on the host: a compiler inside the emulated guest is slow.
             print(f"twmr: firmware: building (or reusing) the build of {df.source}", file=sys.stderr)
@@ -290,6 +302,9 @@ def run(args: argparse.Namespace) -> int:
         events_path=args.fault_events,
         on_fault=args.on_fault,
         sample=args.sample,
+        record_path=args.record,
+        live_port=args.live,
+        live_host=args.live_host,
     )
     report = _report(res)
     if args.csv is not None:
@@ -303,7 +318,7 @@ def run(args: argparse.Namespace) -> int:
     if args.result_file is not None:
         args.result_file.write_text(json.dumps(report))
         return _status_line(res, report)  # the host prints the report and the paths
-    written = [p for p in (args.log, args.csv, args.plot, args.fault_events) if p is not None]
+    written = [p for p in (args.log, args.csv, args.plot, args.fault_events, args.record) if p is not None]
     _print_report(args, report, written)
     return _status_line(res, report)
 

@@ -6,8 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
+from ..comparison import COLUMNS, THESIS_TABLES
 from ..designfile import load_design
 from ..errors import UsageError
+from ..metrics import evaluate
 from ..replay import replay
 from ..scenarios import SCENARIOS
 from ._common import check_input_file
@@ -19,10 +21,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "replay",
         help="check a recorded CAN log against the firmware model",
         description=(
-            "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) through the firmware "
-            "model (twmr.fwmodel, the bit-exact twin inside): every frame the firmware sent must equal the "
+            "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) or an MCAP recording "
+            "of 'twmr hil --record' through the firmware model (twmr.fwmodel, the bit-exact twin inside): "
+            "every frame the firmware sent must equal the "
             "model's prediction from the frames before it. The sidecar LOG.json written next to the log says "
-            "which scenario, design and faults made it.\n\n"
+            "which scenario, design and faults made it (a recording carries it inside; it also gives the thesis "
+            "metric tables of its recorded plant trajectory).\n\n"
             "Exit status: 0 all frames match, 1 some differ, 2 the log cannot be checked (empty, a line that "
             "does not parse, a content that is not its suffix's format, another design or scenario)."
         ),
@@ -32,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("log_positional", nargs="?", type=Path, metavar="LOG", help=argparse.SUPPRESS)
     p.add_argument("--log", type=Path, metavar="LOG",
-                   help="the frame log, as 'twmr hil --log' wrote it (.log, .asc or .blf)")  # fmt: skip
+                   help="the frame log, as 'twmr hil --log' wrote it (.log, .asc or .blf), "
+                   "or a recording of 'twmr hil --record' (.mcap)")  # fmt: skip
     p.add_argument("--design", type=Path, help="design TOML of the firmware (default design/default.toml)")
     p.add_argument("--scenario", choices=list(SCENARIOS), metavar="SCENARIO",
                    help="the scenario the log ran (default: the sidecar's): selects its design variant")  # fmt: skip
@@ -46,10 +51,16 @@ def run(args: argparse.Namespace) -> int:
     args.log = args.log or args.log_positional  # 'twmr replay LOG' still works
     if args.log is None:
         raise UsageError("which log? --log LOG (as 'twmr hil --log' wrote it)")
-    check_input_file("--log", args.log, LOG_SUFFIXES)
+    check_input_file("--log", args.log, (*LOG_SUFFIXES, ".mcap"))
     res = replay(args.log, design=load_design(args.design), scenario_name=args.scenario)
+    metrics = None
+    if args.log.suffix == ".mcap":
+        from ..recording import TOPIC_STATE, info, read_sim
+
+        if info(args.log).counts.get(TOPIC_STATE):
+            metrics = evaluate(read_sim(args.log)).to_dict()
     if args.json:
-        print(json.dumps(res.to_dict(), indent=2))
+        print(json.dumps({**res.to_dict(), **({"metrics": metrics} if metrics else {})}, indent=2))
     else:
         print(
             f"{args.log}: {res.frames} frames, {res.steps} sensor sets, {res.compared} torque frames compared, "
@@ -60,4 +71,20 @@ def run(args: argparse.Namespace) -> int:
         for ex in res.examples:
             print(f"  {args.log}:{ex['line']}: t = {ex['t']:.6f} s: step {ex['step']} {ex['id']}: "
                   f"expected {ex['expected'] or '-'}, got {ex['received']} ({ex['why']})")  # fmt: skip
+        if metrics:
+            print(_metrics_table(metrics))
     return 1 if res.mismatches else 0
+
+
+def _metrics_table(metrics: dict) -> str:
+    """The recorded trajectory's metrics in the thesis Tables 5.2-5.4 layout."""
+    w = [max(len(h), 9) for h, _ in COLUMNS]
+    lines = ["", "recorded plant trajectory, thesis Tables 5.2-5.4 layout (s, %, '-' = undefined):"]
+    lines.append("  " + f"{'output':<34}" + "  ".join(f"{h:>{n}}" for (h, _), n in zip(COLUMNS, w, strict=True)))
+    for state, heading, table in THESIS_TABLES:
+        m = metrics["states"][state]
+        si = m["stepinfo"] or {}
+        cells = [m["iae"] if f == "iae" else si.get(f) for _, f in COLUMNS]
+        row = "  ".join(f"{'-':>{n}}" if v is None else f"{v:>{n}.4f}" for v, n in zip(cells, w, strict=True))
+        lines.append("  " + f"{heading + ' (' + table + ')':<34}" + row)
+    return "\n".join(lines)
