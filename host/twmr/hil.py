@@ -387,9 +387,7 @@ class HilLoop:
                 if rep is not None:
                     rep.filtered += 1
                 continue
-            c0 = time.perf_counter()
             outs = self.model.on_frame(fid, w.data, extended=w.extended, remote=w.remote)
-            self.timing[1] += time.perf_counter() - c0
             if rep is not None and (w.origin != "own" or (w.corrupted and not w.valid)) and fid not in rx:
                 # Built to be rejected: forged, a copy, or corrupted into an invalid frame (a corruption that
                 # leaves a valid frame, a CRC8 collision or a recomputed CRC, is invisible to E2E by design).
@@ -425,13 +423,17 @@ class HilLoop:
     def exchange(self, step: int) -> None:
         """Feed the wire to the oracle, then receive and compare every frame it predicts (strict matching)."""
         expected: list[tuple[float, int, bytes]] = []
+        c0 = time.perf_counter()  # (clock reads are dear in an emulated guest: few of them)
         self._feed(self.bus.drain_wire(), expected)
-        deadline = time.monotonic() + self.timeout_s
+        c1 = time.perf_counter()
+        self.timing[1] += c1 - c0
+        deadline = c1 + self.timeout_s
         i = 0
         while i < len(expected):
-            left = deadline - time.monotonic()
+            left = deadline - time.perf_counter()
             f = self.bus.recv(min(left, 0.05)) if left > 0 else None
-            self._feed(self.bus.drain_wire(), expected)  # forgeries made while receiving
+            if self.bus.wire or isinstance(self.bus, FaultLayer):
+                self._feed(self.bus.drain_wire(), expected)  # forgeries made while receiving
             if f is None:
                 if left <= 0 or (self.fw is not None and not self.fw.alive()):
                     self._missing(step, expected[i][1], expected[i][2])
@@ -672,7 +674,7 @@ class HilLoop:
                         time.sleep(wait)
                 set_counter = k % COUNTER_MOD
                 frames = self.codec.encode_input(set_counter, raw)
-                t_sent = time.monotonic()
+                t_sent = time.monotonic() if not self.strict else 0.0
                 if self.sim_clock:  # the period of set k begins: tick k (the first one sets the reference)
                     self.clock(k)
                 for fid, data in zip(proto_mod.SENSOR_IDS, frames, strict=True):
@@ -682,7 +684,6 @@ class HilLoop:
                 oracle0 = split[1]
                 if self.strict:
                     self.exchange(k)
-                    self.latency.append(time.monotonic() - t_sent)  # sensor set sent -> every answer in
                     for g in self.bus.inbound_due(t + ts):
                         self._host_frame(g)
                 elif not self.exchange_loose(k, t_sent + (self.timeout_s if lockstep else ts), set_counter):
@@ -693,6 +694,8 @@ class HilLoop:
                     self.latency.append(time.monotonic() - t_sent)
                 c3 = perf()
                 split[2] += c3 - c2 - (split[1] - oracle0)
+                if self.strict:
+                    self.latency.append(c3 - c2)  # sensor set sent -> every answer in
                 self.us[k] = self.actuator.last  # the torque of the period's last arrival (held, or new)
                 segs = self.actuator.segments(t)
                 on = self.model.mode == proto_mod.Mode.RUN
