@@ -140,7 +140,7 @@ def test_libfuzzer_finds_nothing_in_a_short_run():
 
 @pytest.mark.fuzz
 def test_the_oracle_catches_a_planted_counter_bug(tmp_path: Path):
-    """A core that also accepts a counter two ahead (one lost frame hidden) must be found in seconds."""
+    """A core whose counter window is one too wide (a jump of MaxDeltaCounter + 1 accepted) must be found."""
     clang = shutil.which("clang")
     if clang is None:
         pytest.skip("clang is not installed (bash hil/fuzz.sh installs it)")
@@ -148,9 +148,9 @@ def test_the_oracle_catches_a_planted_counter_bug(tmp_path: Path):
     shutil.copytree(CORE, core)
     proto = core / "proto.c"
     text = proto.read_text()
-    assert "if (counter != expected) {" in text
-    proto.write_text(text.replace("if (counter != expected) {",
-                                  "if (counter != expected && counter != proto_next_counter(expected)) {"))  # fmt: skip
+    assert "if (delta > TWMR_E2E_MAX_DELTA_COUNTER) {" in text
+    proto.write_text(text.replace("if (delta > TWMR_E2E_MAX_DELTA_COUNTER) {",
+                                  "if (delta > TWMR_E2E_MAX_DELTA_COUNTER + 1u) {"))  # fmt: skip
     exe = tmp_path / "fuzz_mutant"
     srcs = [core / p.name if p.parent == CORE else p for p in SOURCES]
     r = subprocess.run([clang, "-std=c11", "-g", "-O1", "-fsanitize=fuzzer,address,undefined", f"-I{core}", f"-I{GEN}",

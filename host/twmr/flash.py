@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import fwbuild
 from .elfimage import EM_ARM, ET_EXEC, BuildId, ElfImage, build_id_of, read_elf
 from .errors import FlashError, ToolMissing, UsageError
 
@@ -114,8 +115,10 @@ def content_hash(repo: Path | None = None) -> str | None:
         return None
     core, gen = repo / "firmware" / "core", repo / "firmware" / "generated"
     port_srcs = ("startup.c", "clock.c", "bxcan.c", "timebase.c", "main.c", "build_id.c")
+    # The image's C sources are the one list (firmware/sources.mk, as the Makefile takes them), not a glob:
+    # generated or core files the image does not compile (e.g. the ODrive profile's) are not hashed.
     files = [
-        *core.glob("*.c"), *gen.glob("*.c"), *(port / n for n in port_srcs),
+        *(repo / p.relative_to(fwbuild.REPO_ROOT) for p in fwbuild.core_sources()), *(port / n for n in port_srcs),
         *core.glob("*.h"), *gen.glob("*.h"), *port.glob("*.h"),
         port / "stm32f405.ld", port / "arm-flags.mk", port / "Makefile",
     ]  # fmt: skip
