@@ -47,9 +47,10 @@ lint: format-check
 	$(VENV)/bin/ruff check host tests bench
 	$(VENV)/bin/mypy
 
-## format-check: the firmware's one C style (.clang-format); firmware/core/proto.[ch] join after the E2E rework
+## format-check: the firmware's one C style (.clang-format)
 C_FORMATTED := firmware/core/fw.c firmware/core/fw.h firmware/core/mode.c firmware/core/mode.h \
-	firmware/core/oismc.c firmware/core/oismc.h firmware/ports/linux/main.c
+	firmware/core/oismc.c firmware/core/oismc.h firmware/core/proto.c firmware/core/proto.h \
+	firmware/ports/linux/main.c
 format-check:
 	clang-format-14 --dry-run --Werror $(C_FORMATTED)
 
@@ -81,7 +82,7 @@ faults:
 # model as `faults`, plus a UBSan + ASan replay of every wire stream): >= 10^5 faults, 0 false accepts.
 inproc: setup-python
 	$(MAKE) -C firmware/inproc
-	mkdir -p artifacts && $(PY) -m twmr.inproc --faults 100000 --interface wire | tee artifacts/inproc.md
+	mkdir -p artifacts && $(PY) -m twmr.target.inproc --faults 100000 --interface wire | tee artifacts/inproc.md
 
 # The comparison report for a small sweep, kept as a CI artifact (git-ignored).
 compare:

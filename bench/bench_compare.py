@@ -26,8 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from twmr.compare import cpu_count, make_config, run_compare
-from twmr.report import write_report
+from twmr.report.compare import cpu_count, make_config, run_compare
+from twmr.report.document import write_report
 
 TARGET_S = 600.0
 

@@ -31,13 +31,21 @@ from pathlib import Path
 
 import numpy as np
 
-from twmr.designfile import load_design
-from twmr.fixedpoint import FixedPointDesign, fixed_point_design
-from twmr.model import plant as make_plant
-from twmr.sampled import SampledLoop, simulate_sampled
-from twmr.scenarios import SCENARIOS
-from twmr.twin import OismcOutput, OismcState, TwinController, step
-from twmr.verify import CFLAGS, CORE_DIR, build_harness, config_dir, edge_vectors, random_vectors, trajectory_vectors
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
+from twmr.mirror.twin import OismcOutput, OismcState, TwinController, step
+from twmr.sim.plant import plant as make_plant
+from twmr.sim.sampled import SampledLoop, simulate_sampled
+from twmr.sim.scenarios import SCENARIOS
+from twmr.target.verify import (
+    CFLAGS,
+    CORE_DIR,
+    build_harness,
+    config_dir,
+    edge_vectors,
+    random_vectors,
+    trajectory_vectors,
+)
 
 SCENARIO = "case3-matched"
 #: Scenarios timed in Python: a typical one and the slowest (parameters re-evaluated every RK4 substep).

@@ -11,7 +11,7 @@ of a closed-loop case3-matched run (IMU model + estimator twin + twin controller
 compares every output and state word with the twin, and prints the mean instructions per ``est_step``
 (baseline: the same loop around an empty function, measured in the same run) and ``est_step``'s code size.
 Then ``f32q_pil_main.c`` runs ``firmware/core/f32q.h`` on 20000 float32 bit patterns of every class and
-5000 encodes through the ODrive profile's scales, against ``twmr.f32q``.
+5000 encodes through the ODrive profile's scales, against ``twmr.fixedpoint.f32q``.
 Instruction counts do not depend on the machine's load; the load average is printed anyway.
 """
 
@@ -28,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from twmr import estimator as est
-from twmr import f32q, imuloop
-from twmr.designfile import REPO_ROOT, DesignFile, load_design
+from twmr.control import estimator as est
+from twmr.control.designfile import REPO_ROOT, DesignFile, load_design
+from twmr.fixedpoint import f32q as f32q
+from twmr.report import imuloop as imuloop
 
 PORT = REPO_ROOT / "firmware" / "ports" / "qemu-mps2"
 SRCS = (PORT / "est_pil_main.c", PORT / "semihost.c", REPO_ROOT / "firmware/core/estimator.c",
@@ -109,7 +110,7 @@ def main() -> int:
 
 
 def f32q_pil(cflags: list[str], ldflags: list[str], libs: list[str], df: DesignFile) -> int:
-    """Run the f32q conversions on the target against ``twmr.f32q``; returns the number of mismatches."""
+    """Run the f32q conversions on the target against ``twmr.fixedpoint.f32q``; returns the number of mismatches."""
     rng = np.random.default_rng(1)
     sc = f32q.bus_scales(df.bus)
     sign = rng.integers(0, 2, 20000, dtype=np.uint64) << 31
@@ -143,7 +144,8 @@ def f32q_pil(cflags: list[str], ldflags: list[str], libs: list[str], df: DesignF
     kv = dict(re.findall(r"(\w+)=(\d+)", res.stdout + res.stderr))
     per = (int(kv["ticks_step"]) - int(kv["ticks_base"])) * 40.0 / int(kv["records"])
     print(f"f32q: {len(recs)} conversions ({len(bits)} decodes, rejects nan/inf/denormal/range {rejects}), "
-          f"C (Cortex-M4) vs twmr.f32q: {bad} mismatches; ~{per:.0f} instructions per conversion (mean, both kinds, "
+          f"C (Cortex-M4) vs twmr.fixedpoint.f32q: {bad} mismatches; ~{per:.0f} instructions per conversion "
+          f"(mean, both kinds, "
           "including the harness' dispatch)")  # fmt: skip
     return bad
 

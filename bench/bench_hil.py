@@ -23,7 +23,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "host"))
 
-from twmr import vm  # noqa: E402
+from twmr.hil import vm as vm  # noqa: E402
 
 ECHO_C = r"""
 #include <linux/can.h>
@@ -87,9 +87,9 @@ BENCH_FAULTS = "dup=0.01,corrupt=0.005"
 
 
 def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: str | None = None) -> dict[str, object]:
-    from twmr.designfile import load_design
-    from twmr.hil import firmware_for, run_hil, scenario_design
-    from twmr.scenarios import scenario as get
+    from twmr.control.designfile import load_design
+    from twmr.hil.loop import firmware_for, run_hil, scenario_design
+    from twmr.sim.scenarios import scenario as get
 
     firmware_for(scenario_design(load_design(), get(scenario)))
     res = run_hil(scenario, channel=channel, duration_s=duration_s, fast=fast, faults=faults, seed=1,

@@ -2,11 +2,11 @@
 
 Prints, in one run on this machine (with its load average, since other jobs share the cores):
 
-* the scalar path (``twmr.sampled.simulate_sampled`` + ``twmr.twin.TwinController``, one run at a time):
+* the scalar path (``twmr.sim.sampled.simulate_sampled`` + ``twmr.mirror.twin.TwinController``, one run at a time):
   seconds per run, and the 10^4-run time that implies;
 * the batch path inline (one process, one batch): runs/s and the speed-up over the scalar path;
 * the controller alone: batch twin vs scalar twin per run-step;
-* ``twmr.mcjob.run_job`` on an embedded LocalCluster with 1 worker and with 2 workers: runs/s
+* ``twmr.report.mcjob.run_job`` on an embedded LocalCluster with 1 worker and with 2 workers: runs/s
   (compute only, cluster start-up reported separately), and the wall time of 10^4 runs with 2.
 
 Usage: .venv/bin/python bench/bench_montecarlo.py [--runs 10000] [--batch 2500] [--scenario case2-matched]
@@ -20,16 +20,16 @@ import time
 
 import numpy as np
 
-from twmr.batchtwin import BatchTwin
-from twmr.designfile import load_design
-from twmr.fixedpoint import fixed_point_design
-from twmr.mcjob import run_job
-from twmr.model import plant as make_plant
-from twmr.montecarlo import McSpec, simulate_runs
-from twmr.sampled import simulate_sampled
-from twmr.sensors import RawInput
-from twmr.twin import OismcOutput, OismcState, TwinController, step
-from twmr.uncertainty import load_uncertainty
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.batchtwin import BatchTwin
+from twmr.mirror.twin import OismcOutput, OismcState, TwinController, step
+from twmr.report.mcjob import run_job
+from twmr.report.montecarlo import McSpec, simulate_runs
+from twmr.sim.plant import plant as make_plant
+from twmr.sim.sampled import simulate_sampled
+from twmr.sim.sensors import RawInput
+from twmr.sim.uncertainty import load_uncertainty
 
 
 def load() -> str:

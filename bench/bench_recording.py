@@ -33,7 +33,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "host"))
 
-from twmr import vm  # noqa: E402
+from twmr.hil import vm as vm  # noqa: E402
 
 SUBSCRIBER = r"""
 import asyncio, json, sys, websockets
@@ -81,7 +81,7 @@ def _free_port() -> int:
 
 
 def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path) -> dict[str, float]:
-    from twmr.hil import run_hil
+    from twmr.hil.loop import run_hil
 
     kw: dict[str, object] = {}
     sub = None
@@ -114,9 +114,9 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path) ->
 
 
 def measure(scenario: str, duration_s: float, repeats: int, channel: str) -> dict[str, object]:
-    from twmr.designfile import load_design
-    from twmr.hil import firmware_for, scenario_design
-    from twmr.scenarios import scenario as get
+    from twmr.control.designfile import load_design
+    from twmr.hil.loop import firmware_for, scenario_design
+    from twmr.sim.scenarios import scenario as get
 
     firmware_for(scenario_design(load_design(), get(scenario)))
     tmp = Path(tempfile.mkdtemp(prefix="bench-rec-"))

@@ -5,7 +5,7 @@ Run from the repository root::
     .venv/bin/python bench/bench_scenarios.py            # text table
     .venv/bin/python bench/bench_scenarios.py --markdown # the table of docs/benchmarks.md
 
-Each cell is ``time.process_time()`` around ``twmr.simulate.simulate`` (the
+Each cell is ``time.process_time()`` around ``twmr.sim.continuous.simulate`` (the
 design is timed apart), best of ``--repeat`` runs. The baseline, measured in
 the same run, is a bare ``solve_ivp`` of the open-loop linear plant
 ``x' = A x`` (eq. 5.1 matrices) over 10 s with the simulator's own settings
@@ -30,11 +30,11 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from twmr.comparison import controller_design
-from twmr.design import EtaBelowBoundWarning
-from twmr.model import PRESETS, plant
-from twmr.scenarios import SCENARIOS
-from twmr.simulate import simulate
+from twmr.control.design import EtaBelowBoundWarning
+from twmr.report.tables import controller_design
+from twmr.sim.continuous import simulate
+from twmr.sim.plant import PRESETS, plant
+from twmr.sim.scenarios import SCENARIOS
 
 TARGET_S_PER_10S = 1.0
 

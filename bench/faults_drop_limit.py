@@ -1,7 +1,7 @@
 """Drop-rate rungs of the limit search, one spec per rung, inside the vcan guest (docs/faults.md, "Limits of balance").
 
-The rule of ``twmr.faults.search_limits``: a rung passes only if every seed (1-5) keeps its balance for the
-whole run; a rung stops at its first failing seed. Each run is one ``twmr.faults.run_cell`` (case3-matched,
+The rule of ``twmr.hil.campaign.search_limits``: a rung passes only if every seed (1-5) keeps its balance for the
+whole run; a rung stops at its first failing seed. Each run is one ``twmr.hil.campaign.run_cell`` (case3-matched,
 Ts 5 ms, the sanitizer firmware). Prints one JSON line per run, then a Markdown table.
 
     bash hil/vm/run-in-guest.sh --rwdir build/g --timeout 3600 -- \\
@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from twmr import faults
+from twmr.hil import campaign as faults
 
 
 def main() -> None:

@@ -54,7 +54,7 @@ rm -f "$out/.probe"
 
 core="$repo/firmware/core"
 gen="$repo/firmware/generated"
-# The one list of sources and flags (firmware/sources.mk, as the Makefiles and twmr.fwbuild use it).
+# The one list of sources and flags (firmware/sources.mk, as the Makefiles and twmr.target.build use it).
 mkvar() { make -s -C "$repo" -f firmware/sources.mk "print-$1"; }
 srcs=()
 for f in $(mkvar TWMR_CORE_SRCS) $(mkvar TWMR_GEN_SRCS); do srcs+=("$repo/$f"); done

@@ -46,8 +46,8 @@ def vcan_firmware() -> None:
     """Skip (with the reason) unless VCAN_CHANNEL is up; build the Linux firmware and its sanitizer twin if missing."""
     import subprocess
 
-    from twmr import vm
-    from twmr.hil import DEFAULT_FIRMWARE
+    from twmr.hil import vm as vm
+    from twmr.hil.loop import DEFAULT_FIRMWARE
 
     if not vm.host_has_can():
         pytest.skip("this kernel has no CAN support (run inside hil/vm/run-in-guest.sh)")

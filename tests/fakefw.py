@@ -1,8 +1,8 @@
 """A Python fake of the firmware for host-side tests of the HIL loop: ``FirmwareModel`` on a python-can bus.
 
-``ModelFirmware`` is a ``twmr.fwprocess.Firmware`` endpoint: a thread that
+``ModelFirmware`` is a ``twmr.hil.firmware.Firmware`` endpoint: a thread that
 feeds every frame it receives on a python-can bus (``virtual`` by default:
-no kernel CAN needed) to ``twmr.fwmodel.FirmwareModel`` and sends what the
+no kernel CAN needed) to ``twmr.mirror.fwmodel.FirmwareModel`` and sends what the
 model sends. ``tamper(step, frames) -> frames`` lets a test make it
 misbehave (drop, alter, add, delay frames); ``die_at_step`` makes it exit.
 """
@@ -15,10 +15,10 @@ from collections.abc import Callable
 
 import can
 
-from twmr import protocol as proto_mod
-from twmr.fixedpoint import FixedPointDesign
-from twmr.fwmodel import FirmwareModel
-from twmr.fwprocess import ExitSummary
+from twmr.fixedpoint.formats import FixedPointDesign
+from twmr.hil.firmware import ExitSummary
+from twmr.mirror.fwmodel import FirmwareModel
+from twmr.wire import protocol as proto_mod
 
 Tamper = Callable[[int, list[tuple[int, bytes]]], list[tuple[int, bytes]]]
 

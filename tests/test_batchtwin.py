@@ -7,17 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from twmr import sensors as sn
-from twmr import verify
-from twmr.batchplant import BatchMatched, BatchParams, BatchPlant, BatchSensors, quantise16, quantise32
-from twmr.batchtwin import RAW_BOUNDS, BatchTwin, step_records
-from twmr.designfile import load_design
-from twmr.fixedpoint import FixedPointDesign, fixed_point_design
-from twmr.model import plant as make_plant
-from twmr.sampled import SampledLoop
-from twmr.scenarios import scenario
-from twmr.sensors import RAW_FIELDS, RawInput, SensorModel
-from twmr.twin import OismcOutput, OismcState, TwinController, step, step_vectors
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
+from twmr.mirror.batchtwin import RAW_BOUNDS, BatchTwin, step_records
+from twmr.mirror.twin import OismcOutput, OismcState, TwinController, step, step_vectors
+from twmr.sim import sensors as sn
+from twmr.sim.batchplant import BatchMatched, BatchParams, BatchPlant, BatchSensors, quantise16, quantise32
+from twmr.sim.plant import plant as make_plant
+from twmr.sim.sampled import SampledLoop
+from twmr.sim.scenarios import scenario
+from twmr.sim.sensors import RAW_FIELDS, RawInput, SensorModel
+from twmr.target import verify as verify
 
 
 @pytest.fixture(scope="module", params=[32, 16], ids=["w32", "w16"])
@@ -173,8 +173,8 @@ def test_batch_closed_loop_reproduces_the_scalar_loop_bit_for_bit(name: str) -> 
 
 
 def test_a_run_does_not_depend_on_its_batch() -> None:
-    from twmr.montecarlo import RESULT_COLUMNS, McSpec, simulate_runs
-    from twmr.uncertainty import load_uncertainty
+    from twmr.report.montecarlo import RESULT_COLUMNS, McSpec, simulate_runs
+    from twmr.sim.uncertainty import load_uncertainty
 
     spec = McSpec("case3-matched", load_design(), load_uncertainty(), seed=3, duration_s=1.0)
     together = simulate_runs(spec, [4, 9, 2])

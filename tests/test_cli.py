@@ -10,7 +10,7 @@ import pytest
 
 from twmr import cli
 from twmr.commands import _common
-from twmr.model import Plant, plant
+from twmr.sim.plant import Plant, plant
 
 SHORT = ["--duration", "2"]  # keep CLI runs fast where the full scenario is not the point
 
@@ -280,7 +280,7 @@ def test_every_help_ends_with_the_one_exit_code_table(capsys: pytest.CaptureFixt
 def test_help_examples_name_only_existing_scenarios() -> None:
     import re
 
-    from twmr.scenarios import SCENARIOS
+    from twmr.sim.scenarios import SCENARIOS
 
     parser = cli.build_parser()
     for name in ("compare", "design", "faults", "hil", "pil", "replay", "simulate", "verify"):
@@ -350,8 +350,8 @@ def test_bitrate_reaches_python_can(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_plot_titles_name_the_scenarios_own_thesis_figures() -> None:
-    from twmr.plots import THESIS_FIGURES, panel_title
-    from twmr.scenarios import SCENARIOS
+    from twmr.report.figures import THESIS_FIGURES, panel_title
+    from twmr.sim.scenarios import SCENARIOS
 
     assert panel_title("case3-unmatched", "tilt", "tilt angle x1") == "tilt angle x1 (Figure 5.28)"
     assert panel_title("case1-position-yaw", "yaw", "yaw angle x5") == "yaw angle x5 (Figure 5.3)"

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from twmr import guest, vm
+from twmr.hil import guest as guest
+from twmr.hil import vm as vm
 
 _FAKE = r"""#!/usr/bin/env bash
 set -euo pipefail

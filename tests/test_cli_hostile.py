@@ -249,14 +249,14 @@ WORK_ENTRY_POINTS = (
     ("twmr.commands.verify", "verify"),
     ("twmr.commands.pil", "pil"),
     ("twmr.commands.replay", "replay"),
-    ("twmr.faults", "prepare"),
-    ("twmr.faults", "run_matrix"),
-    ("twmr.faults", "search_limits"),
-    ("twmr.faults", "controller_delay_limit"),
-    ("twmr.guest", "run_command_in_guest"),
-    ("twmr.vm", "run_in_guest"),
-    ("twmr.vm", "ensure_installed"),
-    ("twmr.flash", "run_flash"),
+    ("twmr.hil.campaign", "prepare"),
+    ("twmr.hil.campaign", "run_matrix"),
+    ("twmr.hil.campaign", "search_limits"),
+    ("twmr.hil.campaign", "controller_delay_limit"),
+    ("twmr.hil.guest", "run_command_in_guest"),
+    ("twmr.hil.vm", "run_in_guest"),
+    ("twmr.hil.vm", "ensure_installed"),
+    ("twmr.target.flash", "run_flash"),
 )
 
 
@@ -265,7 +265,7 @@ def _preload() -> None:
 
     for mod, _ in WORK_ENTRY_POINTS:
         importlib.import_module(mod)
-    import twmr.plots  # noqa: F401  (matplotlib: the plot-suffix checks load it)
+    import twmr.report.figures  # noqa: F401  (matplotlib: the plot-suffix checks load it)
 
 
 @dataclass(frozen=True)

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from twmr import codegen
 from twmr.cli import main
-from twmr.designfile import DesignFile, load_design
+from twmr.control.designfile import DesignFile, load_design
+from twmr.fixedpoint import codegen as codegen
 
 
 def test_generation_is_byte_identical_for_the_same_design() -> None:

@@ -12,19 +12,19 @@ from typing import Any
 import numpy as np
 import pytest
 
-from twmr import compare as cmp
-from twmr import variants as var
 from twmr.cli import main
-from twmr.design import EtaBelowBoundWarning, design
-from twmr.designfile import load_design
-from twmr.fixedpoint import discrete_from_file, fixed_point_design
-from twmr.metrics import evaluate
-from twmr.model import plant
-from twmr.sampled import FloatRawController, simulate_sampled
-from twmr.scenarios import SCENARIOS
-from twmr.simulate import SimResult, simulate
-from twmr.sweep import Cache, Job, Outcome, run_jobs
-from twmr.twin import TwinController
+from twmr.control.design import EtaBelowBoundWarning, design
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import discrete_from_file, fixed_point_design
+from twmr.mirror.twin import TwinController
+from twmr.report import compare as cmp
+from twmr.report import variants as var
+from twmr.report.sweep import Cache, Job, Outcome, run_jobs
+from twmr.sim.continuous import SimResult, simulate
+from twmr.sim.metrics import evaluate
+from twmr.sim.plant import plant
+from twmr.sim.sampled import FloatRawController, simulate_sampled
+from twmr.sim.scenarios import SCENARIOS
 
 #: A small sweep on top of --quick: one Ts besides the design's, two word lengths, a 2 x 2 map.
 SMALL = [

@@ -16,7 +16,8 @@ import itertools
 import numpy as np
 import pytest
 
-from twmr import e2e, protocol
+from twmr.wire import e2e as e2e
+from twmr.wire import protocol as protocol
 
 #: (weight, patterns, undetected) over the 64 transmitted bits and over the 80 bits with the data ID.
 TRANSMITTED = {1: (64, 0), 2: (2016, 0), 3: (41664, 0), 4: (635376, 5066)}

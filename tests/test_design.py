@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from twmr.design import (
+from twmr.control.design import (
     SMOOTHINGS,
     THESIS_CASE4_POLES,
     DisturbanceBounds,
@@ -21,7 +21,7 @@ from twmr.design import (
     smooth,
 )
 from twmr.errors import DesignError, ParameterError, UsageError
-from twmr.model import plant
+from twmr.sim.plant import plant
 
 EQ_5_4_ROW_1 = (-12.803, -1.308, 2.236, 1.215, 1.118, 0.558)
 

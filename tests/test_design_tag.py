@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from twmr.codegen import CONFIG_HEADER, CONFIG_SOURCE, generate
-from twmr.designfile import load_design
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.codegen import CONFIG_HEADER, CONFIG_SOURCE, generate
 
 CORE = Path(__file__).resolve().parents[1] / "firmware" / "core"
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from twmr.designfile import BusConfig, DesignFile, load_design, parse_design
+from twmr.control.designfile import BusConfig, DesignFile, load_design, parse_design
 from twmr.errors import CodegenError
-from twmr.variants import design_dict, design_from
+from twmr.report.variants import design_dict, design_from
 
 #: The SHA-256 of design/default.toml before the bus table existed (firmware/generated/oismc_config.h).
 DEFAULT_SHA256_PREFIX = "f6ff5bc0db7ffb62"

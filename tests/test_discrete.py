@@ -9,8 +9,8 @@ import control
 import numpy as np
 import pytest
 
-from twmr.design import design
-from twmr.discrete import (
+from twmr.control.design import design
+from twmr.control.discrete import (
     FloatDiscreteController,
     discrete_design,
     discretise,
@@ -18,10 +18,10 @@ from twmr.discrete import (
     zoh,
 )
 from twmr.errors import DesignError, ParameterError, SimulationDiverged
-from twmr.model import plant
-from twmr.sampled import FloatRawController, SampledLoop, iae, simulate_sampled, substeps_for
-from twmr.scenarios import SCENARIOS
-from twmr.sensors import ENC_LSB_RAD, INT16_MAX, INT16_MIN, RawInput, SensorModel
+from twmr.sim.plant import plant
+from twmr.sim.sampled import FloatRawController, SampledLoop, iae, simulate_sampled, substeps_for
+from twmr.sim.scenarios import SCENARIOS
+from twmr.sim.sensors import ENC_LSB_RAD, INT16_MAX, INT16_MIN, RawInput, SensorModel
 
 TS = 0.005
 
@@ -211,7 +211,7 @@ def test_sampled_loop_is_deterministic_and_balances_case_1(dd) -> None:  # type:
 
 
 def test_sampled_loop_matches_the_continuous_simulator_closely(dd) -> None:  # type: ignore[no-untyped-def]
-    from twmr.simulate import simulate
+    from twmr.sim.continuous import simulate
 
     sc = SCENARIOS["case1-rates"]
     cont = simulate(design(dd.plant, sliding=False, torque_limit_nm=60.0), sc, dt_out_s=TS)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from twmr.disturbances import Disturbances, MatchedSinusoid, Step, ThesisUnmatched
-from twmr.scenarios import SCENARIOS
+from twmr.sim.disturbances import Disturbances, MatchedSinusoid, Step, ThesisUnmatched
+from twmr.sim.scenarios import SCENARIOS
 
 T = np.linspace(0.0, 12.0, 2401)
 CASES = {name: s.disturbances for name, s in SCENARIOS.items()}

@@ -1,4 +1,4 @@
-"""E2E protection (twmr.e2e) against the autosar-e2e oracle (its CRC-8H2F) and the AUTOSAR check values."""
+"""E2E protection (twmr.wire.e2e) against the autosar-e2e oracle (its CRC-8H2F) and the AUTOSAR check values."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from e2e.crc import calculate_crc8_h2f
 from hypothesis import given
 from hypothesis import strategies as st
 
-from twmr import e2e
+from twmr.wire import e2e as e2e
 
 payloads = st.binary(min_size=8, max_size=8)
 data_ids = st.integers(0, 0xFFFF)
@@ -140,8 +140,8 @@ def test_the_protocol_1_name_is_an_alias():
 
 def test_max_delta_counter_is_one_less_than_the_watchdog_and_generated_for_the_c():
     """Drift test: the one value, in the C header, and the rule that sets it (docs/faults.md)."""
-    from twmr import protocol
-    from twmr.fwmodel import WATCHDOG_PERIODS
+    from twmr.mirror.fwmodel import WATCHDOG_PERIODS
+    from twmr.wire import protocol as protocol
 
     mode_h = (protocol.DBC_PATH.parents[1] / "core" / "mode.h").read_text()
     assert f"#define MODE_WATCHDOG_PERIODS ({WATCHDOG_PERIODS}u)" in mode_h

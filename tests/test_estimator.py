@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr import estimator as est
-from twmr import imuloop
-from twmr.designfile import REPO_ROOT, load_design
-from twmr.imu import ICM42688P, ImuModel, ImuSample, body_rates, specific_force
-from twmr.model import Params, nonlinear_rhs
+from twmr.control import estimator as est
+from twmr.control.designfile import REPO_ROOT, load_design
+from twmr.report import imuloop as imuloop
+from twmr.sim.imu import ICM42688P, ImuModel, ImuSample, body_rates, specific_force
+from twmr.sim.plant import Params, nonlinear_rhs
 
 CORE = REPO_ROOT / "firmware" / "core"
 GEN = REPO_ROOT / "firmware" / "generated"

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from twmr.designfile import REPO_ROOT
+from twmr.control.designfile import REPO_ROOT
 
 pytestmark = pytest.mark.arm
 
@@ -22,5 +22,5 @@ def test_estimator_and_f32q_on_the_emulated_cortex_m4_equal_their_twins() -> Non
         capture_output=True, text=True, timeout=900, check=False, cwd=REPO_ROOT,
     )  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "vs twin: 0 mismatches" in res.stdout and "vs twmr.f32q: 0 mismatches" in res.stdout
+    assert "vs twin: 0 mismatches" in res.stdout and "vs twmr.fixedpoint.f32q: 0 mismatches" in res.stdout
     print(res.stdout)

@@ -21,10 +21,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twmr import f32q
-from twmr.designfile import REPO_ROOT, BusConfig, load_design
+from twmr.control.designfile import REPO_ROOT, BusConfig, load_design
 from twmr.errors import CodegenError
-from twmr.f32q import Scale, Status
+from twmr.fixedpoint import f32q as f32q
+from twmr.fixedpoint.f32q import Scale, Status
 
 CORE = REPO_ROOT / "firmware" / "core"
 HARNESS = REPO_ROOT / "firmware" / "harness" / "f32q_main.c"

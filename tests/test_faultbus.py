@@ -11,10 +11,11 @@ from pathlib import Path
 import can
 import pytest
 
-from twmr import e2e, protocol
 from twmr.errors import UsageError
-from twmr.faultbus import FaultBus, FaultSpec, FaultSpecError, WireFrame
-from twmr.fwmodel import FirmwareModel
+from twmr.mirror.fwmodel import FirmwareModel
+from twmr.wire import e2e as e2e
+from twmr.wire import protocol as protocol
+from twmr.wire.faults import FaultBus, FaultSpec, FaultSpecError, WireFrame
 
 TS = 0.005
 _channels = itertools.count()
@@ -306,7 +307,7 @@ def test_it_is_a_python_can_bus(channel: str, listener: can.BusABC):
 
 
 def _fx():  # type: ignore[no-untyped-def]
-    from twmr.designfile import load_design
-    from twmr.fixedpoint import fixed_point_design
+    from twmr.control.designfile import load_design
+    from twmr.fixedpoint.formats import fixed_point_design
 
     return fixed_point_design(load_design())

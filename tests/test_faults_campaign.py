@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from twmr import faults
+from twmr.hil import campaign as faults
 
 
 def test_torque_direction_rows_use_the_torque_target_of_each_kind():

@@ -2,7 +2,7 @@
 
 CI runs this suite inside the guest kernel (hil/vm/run-in-guest.sh) with
 TWMR_REQUIRE_MARKERS=vcan, so a skip fails the run. Each test is one lockstep
-run of the HIL loop (twmr.hil with the fault layer) on the sanitizer build of the firmware; the firmware
+run of the HIL loop (twmr.hil.loop with the fault layer) on the sanitizer build of the firmware; the firmware
 model predicts every frame the firmware sends (a single differing byte is a
 mismatch), so "no mismatches" also means every rejection landed in the class
 the protocol names and every FAULT came in the period the watchdog rule says.
@@ -21,9 +21,10 @@ import numpy as np
 import pytest
 
 from conftest import VCAN_CHANNEL
-from twmr import faults, protocol
-from twmr.fwmodel import WATCHDOG_PERIODS
-from twmr.hil import DEFAULT_FIRMWARE, run_hil
+from twmr.hil import campaign as faults
+from twmr.hil.loop import DEFAULT_FIRMWARE, run_hil
+from twmr.mirror.fwmodel import WATCHDOG_PERIODS
+from twmr.wire import protocol as protocol
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("vcan_firmware")]
 CHANNEL = VCAN_CHANNEL

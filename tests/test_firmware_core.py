@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 import e2e_oracle
-from twmr import fwbuild, protocol
+from twmr.target import build as fwbuild
+from twmr.wire import protocol as protocol
 
 REPO = Path(__file__).resolve().parents[1]
 CORE = REPO / "firmware" / "core"

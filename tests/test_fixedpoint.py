@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twmr.designfile import DesignFile, load_design, parse_design
+from twmr.control.designfile import DesignFile, load_design, parse_design
 from twmr.errors import CodegenError
-from twmr.fixedpoint import (
+from twmr.fixedpoint.formats import (
     FixedPointWarning,
     Term,
     build_map,

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from twmr import flash
 from twmr.cli import main
-from twmr.elfimage import BuildId, pack_build_id, read_elf
 from twmr.errors import FlashError, ToolMissing
+from twmr.target import flash as flash
+from twmr.target.elfimage import BuildId, pack_build_id, read_elf
 
 DESIGN = "d35e1a7c0ffee000d35e1a7c0ffee000"
 CONTENT = "c" * 64

@@ -2,8 +2,8 @@
 and a short libFuzzer run (ASan + UBSan) that must find nothing, with an oracle shown to catch a planted bug.
 
 The replay build of firmware/fuzz/fuzz_core.c (gcc, sanitizers on) prints the
-verdict of every frame and every frame the core emits; twmr.fuzzprog computes
-the same trace with twmr.fwmodel. The libFuzzer tests (marker ``fuzz``) call
+verdict of every frame and every frame the core emits; twmr.target.fuzzprog computes
+the same trace with twmr.mirror.fwmodel. The libFuzzer tests (marker ``fuzz``) call
 hil/fuzz.sh, which CI runs for 60 s on its own (``bash hil/fuzz.sh --seconds 60``).
 """
 
@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr import fuzzprog, fwbuild
-from twmr.designfile import load_design
-from twmr.fixedpoint import fixed_point_design
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.target import build as fwbuild
+from twmr.target import fuzzprog as fuzzprog
 
 REPO = Path(__file__).resolve().parents[1]
 CORE = REPO / "firmware" / "core"
@@ -74,7 +75,7 @@ def _compare(exe: Path, files: list[Path], fx) -> int:  # type: ignore[no-untype
 
 
 def test_the_committed_corpus_is_what_the_generator_writes():
-    """The seed programs are reproducible from twmr.fuzzprog (regenerate: see firmware/fuzz/README.md)."""
+    """The seed programs are reproducible from twmr.target.fuzzprog (regenerate: see firmware/fuzz/README.md)."""
     for name, data in fuzzprog.seed_programs().items():
         assert (CORPUS / "core" / f"{name}.bin").read_bytes() == data, name
     for name, data in fuzzprog.decoder_seeds().items():

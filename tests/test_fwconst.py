@@ -1,6 +1,6 @@
 """Drift test: the constants the host reads from firmware/core/*.h are what the C compiler sees there.
 
-``twmr.fwconst`` parses the headers; this compiles a program against the
+``twmr.mirror.fwconst`` parses the headers; this compiles a program against the
 same headers that prints every one of those macros and enums, so a header
 edit the parser misreads, or a Python enum that no longer matches the C
 one, fails here.
@@ -14,8 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from twmr import fwconst, fwmodel, hostside
-from twmr import protocol as proto_mod
+from twmr.hil import host as hostside
+from twmr.mirror import fwconst as fwconst
+from twmr.mirror import fwmodel as fwmodel
+from twmr.wire import protocol as proto_mod
 
 GEN = fwconst.CORE_DIR.parent / "generated"
 ENUMS = {

@@ -16,17 +16,17 @@ import numpy as np
 import pytest
 
 from fakefw import ModelFirmware
-from twmr import protocol as proto_mod
-from twmr.designfile import load_design
+from twmr.control.designfile import load_design
 from twmr.errors import HilError
-from twmr.fixedpoint import fixed_point_design
-from twmr.hil import run_hil, scenario_design, sidecar_path
-from twmr.hostside import ACTUATOR_TIMEOUT_PERIODS
-from twmr.model import plant
-from twmr.replay import replay
-from twmr.sampled import simulate_sampled
-from twmr.scenarios import scenario
-from twmr.twin import TwinController
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.hil.host import ACTUATOR_TIMEOUT_PERIODS
+from twmr.hil.loop import run_hil, scenario_design, sidecar_path
+from twmr.hil.replay import replay
+from twmr.mirror.twin import TwinController
+from twmr.sim.plant import plant
+from twmr.sim.sampled import simulate_sampled
+from twmr.sim.scenarios import scenario
+from twmr.wire import protocol as proto_mod
 
 SCEN = "case1-tilt-position"
 TS = 0.005

@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 
 from conftest import VCAN_CHANNEL
-from twmr.designfile import load_design
+from twmr.control.designfile import load_design
 from twmr.errors import HilError
-from twmr.fixedpoint import fixed_point_design
-from twmr.hil import DEFAULT_FIRMWARE, run_hil, scenario_design
-from twmr.model import plant
-from twmr.replay import replay
-from twmr.sampled import simulate_sampled
-from twmr.scenarios import THESIS_SCENARIOS, scenario
-from twmr.twin import TwinController
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.hil.loop import DEFAULT_FIRMWARE, run_hil, scenario_design
+from twmr.hil.replay import replay
+from twmr.mirror.twin import TwinController
+from twmr.sim.plant import plant
+from twmr.sim.sampled import simulate_sampled
+from twmr.sim.scenarios import THESIS_SCENARIOS, scenario
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("vcan_firmware")]
 CHANNEL = VCAN_CHANNEL
@@ -113,7 +113,7 @@ def test_a_faulted_firmware_log_replays_with_the_live_result(tmp_path: Path) -> 
 
 
 def test_lost_torque_frames_zero_the_actuator_after_its_timeout() -> None:
-    from twmr.hostside import ACTUATOR_TIMEOUT_PERIODS
+    from twmr.hil.host import ACTUATOR_TIMEOUT_PERIODS
 
     res = run_hil("case3-matched", channel=CHANNEL, duration_s=0.6, faults="burst[torque]=1s@0.3s",
                   on_fault="continue")  # fmt: skip

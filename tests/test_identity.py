@@ -1,4 +1,4 @@
-"""The host refuses a firmware of another protocol version or design with one line (twmr.identity)."""
+"""The host refuses a firmware of another protocol version or design with one line (twmr.wire.identity)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ import time
 
 import pytest
 
-from twmr import identity, protocol
 from twmr.errors import HilError
-from twmr.fwmodel import FirmwareModel
-from twmr.transport import Frame
+from twmr.mirror.fwmodel import FirmwareModel
+from twmr.wire import identity as identity
+from twmr.wire import protocol as protocol
+from twmr.wire.transport import Frame
 
 SHA = "f6ff5bc0db7ffb62273be9a3c62d87e0f9ebc262f3bcea5b58e18cf6f613f64f"
 
@@ -51,8 +52,8 @@ def test_silence_is_refused_in_one_line():
 
 
 def test_the_model_answers_identify_and_boot_like_the_core():
-    from twmr.designfile import load_design
-    from twmr.fixedpoint import fixed_point_design
+    from twmr.control.designfile import load_design
+    from twmr.fixedpoint.formats import fixed_point_design
 
     fx = fixed_point_design(load_design(None))
     m = FirmwareModel(fx)

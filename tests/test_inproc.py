@@ -1,4 +1,4 @@
-"""The firmware core in-process (twmr.inproc): the endpoint, and the high-volume campaign's rules.
+"""The firmware core in-process (twmr.target.inproc): the endpoint, and the high-volume campaign's rules.
 
 ``make inproc`` runs the full campaign (>= 10^5 faults); here a small one,
 plus a core with a planted bug (the CRC check removed) to show the harness
@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from twmr import inproc, protocol
-from twmr.fwmodel import FirmwareModel
+from twmr.mirror.fwmodel import FirmwareModel
+from twmr.target import inproc as inproc
+from twmr.wire import protocol as protocol
 
 REPO = Path(__file__).resolve().parents[1]
 CORE = REPO / "firmware" / "core"
@@ -47,8 +48,8 @@ def test_the_endpoint_boots_answers_and_reports_its_exit_summary(library: Path):
 
 
 def test_the_core_and_the_model_agree_frame_by_frame(library: Path):
-    from twmr.designfile import load_design
-    from twmr.fixedpoint import fixed_point_design
+    from twmr.control.designfile import load_design
+    from twmr.fixedpoint.formats import fixed_point_design
 
     fw = inproc.InProcessFirmware(library)
     model = FirmwareModel(fixed_point_design(load_design()))

@@ -10,8 +10,8 @@ from scipy import signal
 from scipy.optimize import brentq
 
 from twmr.errors import ParameterError
-from twmr.metrics import evaluate, reversals_per_s, sliding_metrics, state_metrics, step_view, stepinfo
-from twmr.simulate import SimResult
+from twmr.sim.continuous import SimResult
+from twmr.sim.metrics import evaluate, reversals_per_s, sliding_metrics, state_metrics, step_view, stepinfo
 
 
 def _grid(t_end: float, n: int = 20001) -> np.ndarray:

@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import approx_fprime
 
 from twmr.errors import ParameterError, UsageError
-from twmr.model import PRESETS, Params, linearise, nonlinear_rhs, plant
+from twmr.sim.plant import PRESETS, Params, linearise, nonlinear_rhs, plant
 
 
 def _jacobians(p: Params, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 
 from twmr.cli import main
-from twmr.designfile import load_design
+from twmr.control.designfile import load_design
 from twmr.errors import UsageError
-from twmr.fixedpoint import fixed_point_design
-from twmr.mcjob import row_of, sample_toml
-from twmr.mcsample import BiasedSensors, load_sample
-from twmr.model import plant as make_plant
-from twmr.montecarlo import McSpec, clopper_pearson, simulate_runs, summarise, validate, wilson
-from twmr.sampled import SampledLoop
-from twmr.twin import TwinController
-from twmr.uncertainty import load_uncertainty, parse_uncertainty
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.twin import TwinController
+from twmr.report.mcjob import row_of, sample_toml
+from twmr.report.montecarlo import McSpec, clopper_pearson, simulate_runs, summarise, validate, wilson
+from twmr.sim.mcsample import BiasedSensors, load_sample
+from twmr.sim.plant import plant as make_plant
+from twmr.sim.sampled import SampledLoop
+from twmr.sim.uncertainty import load_uncertainty, parse_uncertainty
 
 
 def test_wilson_and_clopper_pearson_bracket_the_estimate() -> None:

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr.designfile import load_design
-from twmr.mcjob import run_job
-from twmr.montecarlo import RESULT_COLUMNS, McSpec
-from twmr.uncertainty import load_uncertainty
+from twmr.control.designfile import load_design
+from twmr.report.mcjob import run_job
+from twmr.report.montecarlo import RESULT_COLUMNS, McSpec
+from twmr.sim.uncertainty import load_uncertainty
 
 pytestmark = pytest.mark.dask
 

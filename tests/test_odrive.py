@@ -13,8 +13,8 @@ from cantools.database.can import Database
 from hypothesis import given
 from hypothesis import strategies as st
 
-from twmr import odrive
 from twmr.errors import ProtocolError
+from twmr.wire import odrive as odrive
 
 U32 = st.integers(min_value=0, max_value=2**32 - 1)
 
@@ -162,7 +162,7 @@ def test_generated_c_is_cantools_output_of_the_dbc() -> None:
 
 
 def test_bus_load_of_the_odrive_profile_counts_worst_case_frames() -> None:
-    from twmr.designfile import load_design
+    from twmr.control.designfile import load_design
 
     df = load_design("design/odrive.toml")
     frames = odrive.frames_per_step(df)

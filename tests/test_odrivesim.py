@@ -10,11 +10,12 @@ import cantools
 import pytest
 from cantools.database.can import Database
 
-from twmr import f32q, odrive
-from twmr.designfile import load_design
-from twmr.odrive import AxisError, AxisState
-from twmr.odrivesim import SimulatedAxis
-from twmr.sensors import ENC_LSB_RAD, SPEED_LSB_RADPS
+from twmr.control.designfile import load_design
+from twmr.fixedpoint import f32q as f32q
+from twmr.hil.odrivesim import SimulatedAxis
+from twmr.sim.sensors import ENC_LSB_RAD, SPEED_LSB_RADPS
+from twmr.wire import odrive as odrive
+from twmr.wire.odrive import AxisError, AxisState
 
 BUS = load_design("design/odrive.toml").bus
 

@@ -13,12 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr import pil, verify
 from twmr.cli import main
-from twmr.designfile import load_design
+from twmr.control.designfile import load_design
 from twmr.errors import ToolMissing
-from twmr.fixedpoint import fixed_point_design
-from twmr.twin import step_batch
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.twin import step_batch
+from twmr.target import pil as pil
+from twmr.target import verify as verify
 
 pytestmark = [
     pytest.mark.arm,

@@ -1,4 +1,4 @@
-"""The DBC contract and twmr.protocol: fast codecs agree with cantools, range and E2E rejection, C generation."""
+"""The DBC contract and twmr.wire.protocol: fast codecs agree with cantools, range and E2E rejection, C generation."""
 
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import e2e_oracle
-from twmr import e2e, protocol
 from twmr.errors import ProtocolError
-from twmr.protocol import (
+from twmr.wire import e2e as e2e
+from twmr.wire import protocol as protocol
+from twmr.wire.protocol import (
     FW_REJECTS_ID,
     FW_STATUS_ID,
     FW_TELEMETRY_ID,
@@ -266,7 +267,7 @@ def test_lockstep_codec_cost_is_well_under_100_us(proto: protocol.TwmrProtocol):
 
 
 def test_encode_input_takes_the_sensor_model_output(proto: protocol.TwmrProtocol):
-    from twmr.sensors import RawInput
+    from twmr.sim.sensors import RawInput
 
     raw = RawInput(1, 2, 3, 40000, -40000, 5, -6, 1024, 77)
     assert proto.encode_input(9, raw) == proto.encode_sensors(9, 1, 2, 3, 40000, 5, -40000, -6)

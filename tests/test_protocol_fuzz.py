@@ -1,7 +1,7 @@
 """Hypothesis against the Python decoders and the reference receiver: no crash, no accept of an invalid frame.
 
-The properties the C fuzz harness checks, here for twmr.protocol / twmr.e2e /
-twmr.fwmodel: any bytes under any ID either decode or raise ProtocolError;
+The properties the C fuzz harness checks, here for twmr.wire.protocol / twmr.wire.e2e /
+twmr.mirror.fwmodel: any bytes under any ID either decode or raise ProtocolError;
 whatever decodes has a correct E2E CRC and a valid counter; 1- and 2-bit
 errors never decode (the exhaustive count of every error weight is
 tests/test_crc_exhaustive.py); the reference receiver accepts exactly the
@@ -14,10 +14,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twmr import e2e, protocol
-from twmr.designfile import load_design
-from twmr.fixedpoint import fixed_point_design
-from twmr.fwmodel import REJECT_CLASSES, FirmwareModel
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
+from twmr.wire import e2e as e2e
+from twmr.wire import protocol as protocol
 
 PROTO = protocol.protocol()
 IDS = sorted(PROTO.data_ids[name] - 0x5400 + 0x100 for name in PROTO.data_ids)

@@ -16,11 +16,10 @@ import can
 import numpy as np
 import pytest
 
-from twmr import protocol as proto
 from twmr.errors import UsageError
-from twmr.foxglove_layout import LAYOUT_PATH, layout_json
-from twmr.liveview import LiveView
-from twmr.recording import (
+from twmr.hil.foxglove_layout import LAYOUT_PATH, layout_json
+from twmr.hil.liveview import LiveView
+from twmr.hil.recording import (
     METADATA_RESULT,
     METADATA_RUN,
     TOPIC_EVENTS,
@@ -35,6 +34,7 @@ from twmr.recording import (
     read_frames,
     read_sim,
 )
+from twmr.wire import protocol as proto
 
 TS_S = 0.005
 META = {"scenario": "case3-matched", "plant": "table-5.1", "ts_s": TS_S, "design_sha256": "ab" * 32, "seed": 3}
@@ -170,7 +170,8 @@ def test_an_error_that_ends_the_run_is_a_fatal_event_and_the_file_is_still_writt
 
 
 def test_the_shipped_foxglove_layout_is_the_generated_one_and_uses_recorded_topics() -> None:
-    assert LAYOUT_PATH.read_text() == layout_json(), "regenerate: python -m twmr.foxglove_layout > " + str(LAYOUT_PATH)
+    regen = "regenerate: python -m twmr.hil.foxglove_layout > " + str(LAYOUT_PATH)
+    assert LAYOUT_PATH.read_text() == layout_json(), regen
     topics = set(all_schemas(proto.protocol()))
     text = LAYOUT_PATH.read_text()
     used = {v.split(".")[0] for v in _values(json.loads(text))}
@@ -269,9 +270,9 @@ def test_twmr_convert_and_replay_read_recordings(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "made with design abababababab" in err[0]
     # With this tree's design (synthetic torques: mismatches expected, the metrics are the point).
-    from twmr.designfile import load_design
-    from twmr.hil import scenario_design
-    from twmr.scenarios import scenario
+    from twmr.control.designfile import load_design
+    from twmr.hil.loop import scenario_design
+    from twmr.sim.scenarios import scenario
 
     own = tmp_path / "own.mcap"
     rec = Recorder(own, {**META, "design_sha256": scenario_design(load_design(), scenario("case3-matched")).sha256()})

@@ -23,9 +23,9 @@ import pytest
 from conftest import VCAN_CHANNEL
 from test_recording import _watch
 from twmr.errors import SimulationDiverged
-from twmr.hil import HilResult, run_hil
-from twmr.recording import TOPIC_FRAMES, TOPIC_STATE, TOPIC_TORQUE, info, iter_json, read_sim
-from twmr.replay import replay
+from twmr.hil.loop import HilResult, run_hil
+from twmr.hil.recording import TOPIC_FRAMES, TOPIC_STATE, TOPIC_TORQUE, info, iter_json, read_sim
+from twmr.hil.replay import replay
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("vcan_firmware")]
 

@@ -15,14 +15,14 @@ from pathlib import Path
 import pytest
 
 from fakefw import ModelFirmware
-from twmr import protocol as proto_mod
 from twmr.cli import main
-from twmr.designfile import load_design
+from twmr.control.designfile import load_design
 from twmr.errors import HilError
-from twmr.fixedpoint import fixed_point_design
-from twmr.hil import run_hil, scenario_design, sidecar_path
-from twmr.replay import ReplayError, read_frames, replay
-from twmr.scenarios import scenario
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.hil.loop import run_hil, scenario_design, sidecar_path
+from twmr.hil.replay import ReplayError, read_frames, replay
+from twmr.sim.scenarios import scenario
+from twmr.wire import protocol as proto_mod
 
 SCEN = "case1-tilt-position"
 _channels = itertools.count()

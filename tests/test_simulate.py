@@ -10,20 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr.comparison import compare
-from twmr.design import EtaBelowBoundWarning, design
-from twmr.disturbances import Disturbances
+from twmr.control.design import EtaBelowBoundWarning, design
 from twmr.errors import SimulationDiverged
-from twmr.metrics import evaluate
-from twmr.model import INPUT_NAMES, STATE_NAMES, plant
-from twmr.scenarios import SCENARIOS, scenario
-from twmr.simulate import (
+from twmr.report.tables import compare
+from twmr.sim.continuous import (
     ContinuousController,
     SimResult,
     scenario_bounds,
     simulate,
     warn_if_eta_below_scenario_bound,
 )
+from twmr.sim.disturbances import Disturbances
+from twmr.sim.metrics import evaluate
+from twmr.sim.plant import INPUT_NAMES, STATE_NAMES, plant
+from twmr.sim.scenarios import SCENARIOS, scenario
 
 
 @pytest.fixture(autouse=True)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from twmr import flash
-from twmr.elfimage import build_id_of, read_elf
+from twmr.target import flash as flash
+from twmr.target.elfimage import build_id_of, read_elf
 
 PORT = flash.PORT_DIR
 UNIMP_WRITE = re.compile(r"(\w+): unimplemented device write \(size 4, offset 0x([0-9a-f]+), value 0x([0-9a-f]+)\)")

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import pyocd
 import pytest
 
-from twmr.designfile import REPO_ROOT
+from twmr.control.designfile import REPO_ROOT
 
 HEADER = REPO_ROOT / "firmware" / "ports" / "stm32f4" / "stm32f405_regs.h"
 SVD_ZIP = os.path.join(os.path.dirname(pyocd.__file__), "debug", "svd", "svd_data.zip")

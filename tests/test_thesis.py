@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 from twmr import cli
-from twmr.thesis import STATUSES
+from twmr.report.thesis import STATUSES
 
-#: Chapter 5 as printed: Figures 5.1-5.39 and Tables 5.1-5.4 (stated here, independently of twmr.thesis.ITEMS).
+#: Chapter 5 as printed: Figures 5.1-5.39 and Tables 5.1-5.4 (stated here, independently of twmr.report.thesis.ITEMS).
 CHAPTER_5 = [f"Figure 5.{i}" for i in range(1, 40)] + [f"Table 5.{i}" for i in range(1, 5)]
 
 

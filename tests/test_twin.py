@@ -10,10 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twmr.designfile import DesignFile, load_design
-from twmr.fixedpoint import FixedPointDesign, fixed_point_design
-from twmr.sensors import RAW_FIELDS, RawInput
-from twmr.twin import (
+from twmr.control.designfile import DesignFile, load_design
+from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
+from twmr.mirror.twin import (
     RESULT_WORDS,
     OismcOutput,
     OismcState,
@@ -26,6 +25,7 @@ from twmr.twin import (
     step_batch,
     step_vectors,
 )
+from twmr.sim.sensors import RAW_FIELDS, RawInput
 
 I64 = st.integers(min_value=-(2**62), max_value=2**62)
 W32 = (1 << 31) - 1
@@ -207,7 +207,7 @@ def test_setpoint_change_does_not_kick_the_sliding_variable(fx: FixedPointDesign
 
 
 def test_batch_twin_equals_the_scalar_twin(fx: FixedPointDesign, rng: np.random.Generator) -> None:
-    from twmr.verify import edge_vectors, random_vectors
+    from twmr.target.verify import edge_vectors, random_vectors
 
     vec = np.concatenate([edge_vectors(fx.config), random_vectors(rng, 3000, fx.word_bits)])
     np.testing.assert_array_equal(step_batch(fx.config, vec), step_vectors(fx.config, vec))

@@ -20,8 +20,9 @@ from typing import Any
 
 import pytest
 
-from twmr import protocol, vm
-from twmr.protocol import (
+from twmr.hil import vm as vm
+from twmr.wire import protocol as protocol
+from twmr.wire.protocol import (
     FW_REJECTS_ID,
     FW_STATUS_ID,
     FW_TELEMETRY_ID,

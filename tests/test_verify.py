@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from twmr.cli import main
-from twmr.designfile import load_design
-from twmr.fixedpoint import fixed_point_design
-from twmr.twin import step_batch
-from twmr.verify import (
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.twin import step_batch
+from twmr.target.verify import (
     CFLAGS,
     build_harness,
     compare,

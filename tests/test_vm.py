@@ -1,4 +1,4 @@
-"""twmr.vm and hil/vm/: CAN detection, vcan commands, the guest launcher's command line, one real guest boot."""
+"""twmr.hil.vm and hil/vm/: CAN detection, vcan commands, the guest launcher's command line, one real guest boot."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from twmr import vm
+from twmr.hil import vm as vm
 
 VM_DIR = Path(__file__).resolve().parents[1] / "hil" / "vm"
 

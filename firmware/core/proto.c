@@ -100,8 +100,7 @@ static proto_event proto_event_of(proto_event_kind_t kind)
 }
 
 /* Step 1: which consumed message is this, and its data ID; false if none. */
-static bool proto_classify(const proto_state *st_p, const can_frame_t *frame_p, proto_rx_t *rx_p,
-                           uint16_t *data_id_p)
+static bool proto_classify(const proto_state *st_p, const can_frame_t *frame_p, proto_rx_t *rx_p, uint16_t *data_id_p)
 {
     if ((frame_p->flags & (CAN_FRAME_FLAG_EXT | CAN_FRAME_FLAG_RTR)) != 0u) {
         return false;
@@ -137,9 +136,9 @@ static bool proto_take_command(proto_state *st_p, const uint8_t *data_p, uint8_t
 {
     struct twmr_host_command_t msg;
     (void)twmr_host_command_unpack(&msg, data_p, CAN_FRAME_DATA_MAX);
-    if (!twmr_host_command_mode_request_is_in_range(msg.mode_request) ||
-        !twmr_host_command_position_ref_is_in_range(msg.position_ref) ||
-        !twmr_host_command_heading_ref_is_in_range(msg.heading_ref)) {
+    if (!twmr_host_command_mode_request_is_in_range(msg.mode_request)
+        || !twmr_host_command_position_ref_is_in_range(msg.position_ref)
+        || !twmr_host_command_heading_ref_is_in_range(msg.heading_ref)) {
         return false;
     }
     st_p->position_ref_raw = msg.position_ref;
@@ -177,8 +176,8 @@ static bool proto_take_imu(proto_state *st_p, const uint8_t *data_p)
 {
     struct twmr_imu_t msg;
     (void)twmr_imu_unpack(&msg, data_p, CAN_FRAME_DATA_MAX);
-    if (!twmr_imu_pitch_is_in_range(msg.pitch) || !twmr_imu_pitch_rate_is_in_range(msg.pitch_rate) ||
-        !twmr_imu_yaw_rate_is_in_range(msg.yaw_rate)) {
+    if (!twmr_imu_pitch_is_in_range(msg.pitch) || !twmr_imu_pitch_rate_is_in_range(msg.pitch_rate)
+        || !twmr_imu_yaw_rate_is_in_range(msg.yaw_rate)) {
         return false;
     }
     st_p->pending.pitch_raw = msg.pitch;
@@ -203,8 +202,7 @@ static bool proto_take_wheel_right(proto_state *st_p, const uint8_t *data_p)
 {
     struct twmr_wheel_right_t msg;
     (void)twmr_wheel_right_unpack(&msg, data_p, CAN_FRAME_DATA_MAX);
-    if (!twmr_wheel_right_enc_angle_is_in_range(msg.enc_angle) ||
-        !twmr_wheel_right_speed_is_in_range(msg.speed)) {
+    if (!twmr_wheel_right_enc_angle_is_in_range(msg.enc_angle) || !twmr_wheel_right_speed_is_in_range(msg.speed)) {
         return false;
     }
     st_p->pending.enc_right_raw = msg.enc_angle;

@@ -30,9 +30,9 @@
 
 /* One classic CAN frame as every port hands it to the core. */
 typedef struct {
-    uint32_t id;    /* 11-bit identifier (29-bit with CAN_FRAME_FLAG_EXT), no flag bits */
-    uint8_t flags;  /* CAN_FRAME_FLAG_* */
-    uint8_t dlc;    /* 0..8 */
+    uint32_t id;   /* 11-bit identifier (29-bit with CAN_FRAME_FLAG_EXT), no flag bits */
+    uint8_t flags; /* CAN_FRAME_FLAG_* */
+    uint8_t dlc;   /* 0..8 */
     uint8_t data[CAN_FRAME_DATA_MAX];
 } can_frame_t;
 
@@ -72,10 +72,10 @@ typedef enum {
 
 typedef struct {
     proto_event_kind_t kind;
-    proto_reject_t reject;  /* PROTO_EV_REJECTED */
-    uint8_t mode_request;   /* PROTO_EV_COMMAND: 0 none, 1 enable, 2 disable, 3 clear fault */
-    uint8_t set_counter;    /* PROTO_EV_STEP: the alive counter of the completed set */
-    uint16_t clock_ticks;   /* PROTO_EV_CLOCK: periods since the last valid SimClock, 0..PROTO_CLOCK_MAX_ADVANCE */
+    proto_reject_t reject; /* PROTO_EV_REJECTED */
+    uint8_t mode_request;  /* PROTO_EV_COMMAND: 0 none, 1 enable, 2 disable, 3 clear fault */
+    uint8_t set_counter;   /* PROTO_EV_STEP: the alive counter of the completed set */
+    uint16_t clock_ticks;  /* PROTO_EV_CLOCK: periods since the last valid SimClock, 0..PROTO_CLOCK_MAX_ADVANCE */
 } proto_event;
 
 #define PROTO_SET_COMPLETE (0x07u) /* pending_mask with Imu, WheelLeft and WheelRight in */
@@ -91,9 +91,9 @@ typedef struct {
     oismc_input pending;                     /* sensor fields of that set */
     int32_t position_ref_raw;                /* latched from the last valid HostCommand */
     int16_t heading_ref_raw;
-    bool accept_clock;                       /* consume SimClock frames (else they are wrong ID) */
-    bool clock_seen;                         /* a SimClock tick was taken before */
-    uint32_t clock_tick;                     /* the last valid SimClock.Tick */
+    bool accept_clock;   /* consume SimClock frames (else they are wrong ID) */
+    bool clock_seen;     /* a SimClock tick was taken before */
+    uint32_t clock_tick; /* the last valid SimClock.Tick */
 } proto_state;
 
 /* Everything cleared; accept_clock false (a port's own timer drives the ticks). */

@@ -15,8 +15,8 @@ import warnings
 from collections.abc import Sequence
 from typing import NoReturn
 
-from . import __version__, commands
-from .errors import EXIT_INTERRUPTED, TwmrError, UsageError, exit_code_help
+from twmr import __version__, commands
+from twmr.errors import EXIT_INTERRUPTED, TwmrError, UsageError, exit_code_help
 
 
 class _Parser(argparse.ArgumentParser):

@@ -494,8 +494,8 @@ int main(int argc, char **argv)
     fprintf(stderr,
             "twmr-fw-linux: rx %" PRIu64 " tx %" PRIu64 " tx_errors %" PRIu64 " ticks %" PRIu64 " late %" PRIu64
             " steps %" PRIu32 " mode %d fault %d rejects id %" PRIu32 " dlc %" PRIu32 " crc %" PRIu32
-            " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32
-            " clock_lost %" PRIu64 " lost_frames %" PRIu32 "\n",
+            " repeated %" PRIu32 " skipped %" PRIu32 " range %" PRIu32 " clock_frames %" PRIu32 " clock_lost %" PRIu64
+            " lost_frames %" PRIu32 "\n",
             stats.rx_frames, stats.tx_frames, stats.tx_errors, stats.ticks, stats.ticks_late, fw_steps_done(&fw),
             (int)fw_mode(&fw), (int)fw_fault(&fw), fw_rejects(&fw, PROTO_REJ_WRONG_ID),
             fw_rejects(&fw, PROTO_REJ_WRONG_DLC), fw_rejects(&fw, PROTO_REJ_BAD_CRC),

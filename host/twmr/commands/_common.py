@@ -16,10 +16,10 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
-from ..design import SMOOTHINGS, THESIS_Q, THESIS_R, DisturbanceBounds, OismcDesign, design
-from ..errors import UsageError
-from ..model import PRESETS, Params, Plant, plant
-from ..scenarios import SCENARIOS, THESIS_SCENARIOS
+from twmr.control.design import SMOOTHINGS, THESIS_Q, THESIS_R, DisturbanceBounds, OismcDesign, design
+from twmr.errors import UsageError
+from twmr.sim.plant import PRESETS, Params, Plant, plant
+from twmr.sim.scenarios import SCENARIOS, THESIS_SCENARIOS
 
 PARAM_NAMES = tuple(f.name for f in fields(Params))
 
@@ -286,7 +286,7 @@ def build_plant(args: argparse.Namespace) -> Plant:
 
 
 def design_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of ``twmr.design.design`` from the controller options (validated)."""
+    """Keyword arguments of ``twmr.control.design.design`` from the controller options (validated)."""
     eta_text = str(args.eta).strip()
     eta = None if eta_text.lower() == "auto" else parse_float("--eta", eta_text, positive=True)
     bounds = DisturbanceBounds(

@@ -9,9 +9,9 @@ import re
 import sys
 from pathlib import Path
 
-from .. import codegen
-from ..designfile import load_design
-from ..errors import UsageError
+from twmr.control.designfile import load_design
+from twmr.errors import UsageError
+from twmr.fixedpoint import codegen as codegen
 
 _DESCRIPTION = """\
 Turn the controller design (default design/default.toml) into the constants of
@@ -19,7 +19,7 @@ the fixed-point OISMC core: firmware/generated/oismc_config.h (word length,
 signal formats proposed from the declared ranges, torque limit, the design's
 SHA-256) and oismc_config.c (the quantised gain tables). The arithmetic is the
 hand-written firmware/core/oismc.c, specified in docs/fixed-point.md. Also
-regenerates the CAN frame C from firmware/can/twmr.dbc (twmr.protocol).
+regenerates the CAN frame C from firmware/can/twmr.dbc (twmr.wire.protocol).
 
 Output is byte-identical for the same design. --check writes nothing and
 exits 1 naming every file that differs from what the design generates.
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     written = codegen.write(files, out)
     if args.json:
-        from ..fixedpoint import fixed_point_design
+        from twmr.fixedpoint.formats import fixed_point_design
 
         report = fixed_point_design(df).to_dict()
         report["written"] = [str(p) for p in written]

@@ -9,8 +9,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .. import guest
-from ..compare import (
+from twmr.commands._common import add_scenario_option, parse_float, print_written
+from twmr.errors import UsageError
+from twmr.hil import guest as guest
+from twmr.report.compare import (
     DEFAULT_MAP_AMPLITUDE,
     DEFAULT_MAP_ETA,
     DEFAULT_S_FRAC_GRID,
@@ -23,9 +25,7 @@ from ..compare import (
     make_config,
     run_compare,
 )
-from ..errors import UsageError
-from ..simulate import warn_design_eta
-from ._common import add_scenario_option, parse_float, print_written
+from twmr.sim.continuous import warn_design_eta
 
 _DESCRIPTION = """\
 What does implementing the thesis controller on a microcontroller cost?
@@ -153,7 +153,7 @@ def _ints(option: str, text: str | None) -> tuple[int, ...] | None:
 
 def run(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
-    from ..report import check_out_dir, finite, write_report  # matplotlib: only when a report is written
+    from twmr.report.document import check_out_dir, finite, write_report  # matplotlib: only when a report is written
 
     check_out_dir(out_dir)
     jobs = cpu_count() if args.jobs is None else int(parse_float("--jobs", args.jobs, positive=True))

@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from ..errors import UsageError
-from ..recording import convert, info
+from twmr.errors import UsageError
+from twmr.hil.recording import convert, info
 
 
 def register(sub: argparse._SubParsersAction) -> None:

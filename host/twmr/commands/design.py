@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..design import SMOOTHINGS, OismcDesign
-from ..designfile import DesignFile, load_design
-from ..discrete import DiscreteDesign
-from ..errors import UsageError
-from ..fixedpoint import fixed_point_design
-from ..model import STATE_NAMES
-from ._common import add_design_options, add_plant_options, build_plant, design_kwargs, make_design
+from twmr.commands._common import add_design_options, add_plant_options, build_plant, design_kwargs, make_design
+from twmr.control.design import SMOOTHINGS, OismcDesign
+from twmr.control.designfile import DesignFile, load_design
+from twmr.control.discrete import DiscreteDesign
+from twmr.errors import UsageError
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.sim.plant import STATE_NAMES
 
 _DESCRIPTION = """\
 Design the thesis controller for a plant preset and print the design model

@@ -7,10 +7,18 @@ import json
 import sys
 from pathlib import Path
 
-from .. import faults, guest
-from ..errors import UsageError
-from ..faultbus import FaultSpec
-from ._common import DEFAULT_SEED, add_scenario_option, check_output_file, duration_type, print_written, seed_type
+from twmr.commands._common import (
+    DEFAULT_SEED,
+    add_scenario_option,
+    check_output_file,
+    duration_type,
+    print_written,
+    seed_type,
+)
+from twmr.errors import UsageError
+from twmr.hil import campaign as faults
+from twmr.hil import guest as guest
+from twmr.wire.faults import FaultSpec
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "The fault campaign (docs/faults.md). Every cell is a lockstep HIL run of the sanitizer\n"
             "build of the firmware over vcan with one fault spec injected between the host and the\n"
-            "bus (twmr.faultbus); the firmware model predicts every frame the firmware must send.\n"
+            "bus (twmr.wire.faults); the firmware model predicts every frame the firmware must send.\n"
             "Per cell: frames injected, frames built to be rejected and how many were, the firmware's\n"
             "rejection count, false accepts (must be 0), FAULT and the time to it, whether the robot\n"
             "kept its balance, max tilt, frames that differ from the model.\n\n"

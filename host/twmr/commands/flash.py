@@ -7,8 +7,8 @@ import json
 import shutil
 from pathlib import Path
 
-from .. import flash
-from ..errors import UsageError
+from twmr.errors import UsageError
+from twmr.target import flash as flash
 
 
 def register(sub: argparse._SubParsersAction) -> None:

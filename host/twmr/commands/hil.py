@@ -8,19 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from .. import guest
-from ..comparison import COLUMNS, THESIS_TABLES
-from ..designfile import load_design
-from ..errors import UsageError
-from ..faultbus import FaultSpec
-from ..hil import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, scenario_design
-from ..metrics import evaluate
-from ..model import PRESETS
-from ..protocol import Fault, Mode
-from ..scenarios import SCENARIOS, scenario
-from ..simulate import warn_design_eta
-from ..vm import _check_channel
-from ._common import (
+from twmr.commands._common import (
     DEFAULT_SEED,
     MAX_DURATION_S,
     atomic_output,
@@ -31,6 +19,18 @@ from ._common import (
     print_written,
     seed_type,
 )
+from twmr.control.designfile import load_design
+from twmr.errors import UsageError
+from twmr.hil import guest as guest
+from twmr.hil.loop import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, scenario_design
+from twmr.hil.vm import _check_channel
+from twmr.report.tables import COLUMNS, THESIS_TABLES
+from twmr.sim.continuous import warn_design_eta
+from twmr.sim.metrics import evaluate
+from twmr.sim.plant import PRESETS
+from twmr.sim.scenarios import SCENARIOS, scenario
+from twmr.wire.faults import FaultSpec
+from twmr.wire.protocol import Fault, Mode
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -232,7 +232,7 @@ LOG_SUFFIXES = (".log", ".asc", ".blf")
 
 def check_outputs(args: argparse.Namespace) -> None:
     """Every output path is writable where asked, before any build or guest boot (no folder is created)."""
-    from ..plots import FORMATS
+    from twmr.report.figures import FORMATS
 
     for option, suffixes in (("--log", LOG_SUFFIXES), ("--csv", (".csv",)), ("--plot", FORMATS),
                              ("--fault-events", (".jsonl", ".json")), ("--record", (".mcap",))):  # fmt: skip
@@ -311,7 +311,7 @@ def run(args: argparse.Namespace) -> int:
         with atomic_output(args.csv) as tmp:
             res.sim.write_csv(tmp)
     if args.plot is not None:
-        from ..plots import save_comparison
+        from twmr.report.figures import save_comparison
 
         with atomic_output(args.plot) as tmp:
             save_comparison([res.sim], tmp, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")

@@ -8,12 +8,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..designfile import load_design
-from ..engine import check_scheduler
-from ..errors import UsageError
-from ..montecarlo import CONTROLLERS, McSpec, simulate_runs, validate
-from ..scenarios import SCENARIOS
-from ..uncertainty import DEFAULT_UNCERTAINTY_PATH, load_uncertainty
+from twmr.control.designfile import load_design
+from twmr.errors import UsageError
+from twmr.report.engine import check_scheduler
+from twmr.report.montecarlo import CONTROLLERS, McSpec, simulate_runs, validate
+from twmr.sim.scenarios import SCENARIOS
+from twmr.sim.uncertainty import DEFAULT_UNCERTAINTY_PATH, load_uncertainty
 
 _DESCRIPTION = """\
 How likely is it that a real robot, whose mass, geometry, sensors and timing are only
@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     argv = _argv(args, duration)
 
     if args.run_index is not None:
-        from ..mcjob import rerun_command, row_of, sample_toml
+        from twmr.report.mcjob import rerun_command, row_of, sample_toml
 
         k = _int("--run-index", args.run_index, 0)
         table = simulate_runs(spec, [k])
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         sp = out / f"run-{k}.toml"
         sp.write_text(sample_toml(spec, row))
-        from ..mcjob import hil_command
+        from twmr.report.mcjob import hil_command
 
         doc: dict[str, Any] = {
             "run": row,
@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"sample: {sp}\nfirmware: {doc['hil']}")
         return 0
 
-    from ..mcjob import run_job, write_outputs
+    from twmr.report.mcjob import run_job, write_outputs
 
     res = run_job(
         spec,

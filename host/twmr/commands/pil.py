@@ -5,10 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..designfile import load_design
-from ..errors import UsageError
-from ..pil import TARGET_INSTRUCTIONS, pil
-from ._common import (
+from twmr.commands._common import (
     DEFAULT_SEED,
     MAX_VECTORS,
     add_scenario_option,
@@ -17,6 +14,9 @@ from ._common import (
     seed_type,
     selected_scenarios,
 )
+from twmr.control.designfile import load_design
+from twmr.errors import UsageError
+from twmr.target.pil import TARGET_INSTRUCTIONS, pil
 
 #: The most single-step repetitions per closed-loop step (each one is a QEMU batch over ~26 000 steps).
 MAX_REPEAT = 100

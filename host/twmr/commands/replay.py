@@ -6,14 +6,14 @@ import argparse
 import json
 from pathlib import Path
 
-from ..comparison import COLUMNS, THESIS_TABLES
-from ..designfile import load_design
-from ..errors import UsageError
-from ..metrics import evaluate
-from ..replay import replay
-from ..scenarios import SCENARIOS
-from ._common import check_input_file
-from .hil import LOG_SUFFIXES
+from twmr.commands._common import check_input_file
+from twmr.commands.hil import LOG_SUFFIXES
+from twmr.control.designfile import load_design
+from twmr.errors import UsageError
+from twmr.hil.replay import replay
+from twmr.report.tables import COLUMNS, THESIS_TABLES
+from twmr.sim.metrics import evaluate
+from twmr.sim.scenarios import SCENARIOS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="check a recorded CAN log against the firmware model",
         description=(
             "Replay a frame log written by 'twmr hil --log' (candump .log, .asc or .blf) or an MCAP recording "
-            "of 'twmr hil --record' through the firmware model (twmr.fwmodel, the bit-exact twin inside): "
+            "of 'twmr hil --record' through the firmware model (twmr.mirror.fwmodel, the bit-exact twin inside): "
             "every frame the firmware sent must equal the "
             "model's prediction from the frames before it. The sidecar LOG.json written next to the log says "
             "which scenario, design and faults made it (a recording carries it inside; it also gives the thesis "
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     res = replay(args.log, design=load_design(args.design), scenario_name=args.scenario)
     metrics = None
     if args.log.suffix == ".mcap":
-        from ..recording import TOPIC_STATE, info, read_sim
+        from twmr.hil.recording import TOPIC_STATE, info, read_sim
 
         if info(args.log).counts.get(TOPIC_STATE):
             metrics = evaluate(read_sim(args.log)).to_dict()

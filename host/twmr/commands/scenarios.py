@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..scenarios import SCENARIOS
+from twmr.sim.scenarios import SCENARIOS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -7,11 +7,7 @@ import json
 import math
 from pathlib import Path
 
-from ..comparison import CONTROLLERS, Comparison, compare, header, text_tables, to_json, with_overrides
-from ..errors import UsageError
-from ..scenarios import SCENARIOS, scenario
-from ..simulate import FIXED_STEP_S, warn_if_eta_below_scenario_bound
-from ._common import (
+from twmr.commands._common import (
     MAX_DURATION_S,
     MAX_SAMPLES,
     add_design_options,
@@ -24,6 +20,10 @@ from ._common import (
     parse_vector,
     print_written,
 )
+from twmr.errors import UsageError
+from twmr.report.tables import CONTROLLERS, Comparison, compare, header, text_tables, to_json, with_overrides
+from twmr.sim.continuous import FIXED_STEP_S, warn_if_eta_below_scenario_bound
+from twmr.sim.scenarios import SCENARIOS, scenario
 
 _DESCRIPTION = """\
 Simulate a named scenario (see 'twmr scenarios') in closed loop with each
@@ -163,7 +163,7 @@ def _write_csvs(cmp: Comparison, path: Path) -> list[str]:
 
 
 def _sim_kwargs(args: argparse.Namespace, dt: float) -> dict[str, object]:
-    """Integrator keywords of ``twmr.simulate.simulate`` from --integrator, --step, --sample."""
+    """Integrator keywords of ``twmr.sim.continuous.simulate`` from --integrator, --step, --sample."""
     out: dict[str, object] = {}
     if args.integrator != "auto":
         out["method"] = args.integrator
@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     plot = None if args.plot is None else Path(args.plot)
     csv = None if args.csv is None else Path(args.csv)
     if plot is not None:
-        from ..plots import FORMATS
+        from twmr.report.figures import FORMATS
 
         check_output_file("--plot", plot, FORMATS)
     if csv is not None:
@@ -219,7 +219,10 @@ def run(args: argparse.Namespace) -> int:
         warn_if_eta_below_scenario_bound(r.design, scen)
     files: dict[str, object] = {"plot": None, "csv": []}
     if plot is not None:
-        from ..plots import save_comparison, save_initial_states  # matplotlib loads only when a plot is asked for
+        from twmr.report.figures import (  # matplotlib loads only when a plot is asked for
+            save_comparison,
+            save_initial_states,
+        )
 
         if len(x0s) > 1:
             extra = [

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ..model import PRESETS
+from twmr.sim.plant import PRESETS
 
 _DESCRIPTION = """\
 Regenerate thesis chapter 5 (cases 1-4, Figures 5.1-5.39, Tables 5.1-5.4)
@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..thesis import STATUSES, build  # matplotlib loads only for this command
+    from twmr.report.thesis import STATUSES, build  # matplotlib loads only for this command
 
     res = build(Path(args.out), plant_preset=args.plant, quick=args.quick)
     if args.json:

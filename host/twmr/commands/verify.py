@@ -6,15 +6,22 @@ import argparse
 import json
 import sys
 
-from ..designfile import load_design
-from ..errors import UsageError
-from ..verify import verify
-from ._common import DEFAULT_SEED, MAX_VECTORS, add_scenario_option, count_type, seed_type, selected_scenarios
+from twmr.commands._common import (
+    DEFAULT_SEED,
+    MAX_VECTORS,
+    add_scenario_option,
+    count_type,
+    seed_type,
+    selected_scenarios,
+)
+from twmr.control.designfile import load_design
+from twmr.errors import UsageError
+from twmr.target.verify import verify
 
 _DESCRIPTION = """\
 Compile the fixed-point OISMC core with the design's generated constants
 (gcc, -std=c11 -Wall -Wextra -Wconversion -Werror -pedantic) into a host
-harness and compare it word for word with the Python twin (twmr.twin):
+harness and compare it word for word with the Python twin (twmr.mirror.twin):
 
   * N random (input, state) vectors: half uniform over every C type's full
     range, half log-uniform magnitudes, plus an edge table (0, +-1,

@@ -1,0 +1,1 @@
+"""The controller's design: LQR, pole placement, OISMC and SMC, the design file, the discrete law, the estimator."""

@@ -1,0 +1,464 @@
+"""The fault campaign: a matrix of fault kind x rate x scenario (x Ts) over vcan, and the limits of balance.
+
+Each cell is one lockstep HIL run (``twmr.hil.loop.run_hil`` with ``faults=``) with one fault spec,
+on the sanitizer build of the firmware (a UBSan/ASan report is a finding),
+and reports: frames injected, frames built to be rejected and how many were,
+false accepts (0 is the requirement for corruption and masquerade), the
+firmware's and the host's rejection counts, time to FAULT, whether balance
+was held, max tilt, and any frame of the firmware that differs from the
+model's prediction.
+
+``limits`` searches, per sample time, the largest drop rate and the largest
+constant delay at which the robot still balances: a ladder of values, each
+run with several seeds for drops, stopping at the first that fails.
+
+A design for another Ts gets its own firmware: its constants are generated
+with ``twmr.fixedpoint.codegen`` into ``build/config-<hash>/`` and built with the
+firmware Makefile (``twmr.hil.loop.firmware_for``), here with the ``-asan``
+target too.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from twmr.control.designfile import DesignFile, load_design
+from twmr.errors import HilError, UsageError
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.hil.loop import DEFAULT_FIRMWARE, REPO_ROOT, firmware_for, run_hil, scenario_design
+from twmr.sim.plant import plant
+from twmr.sim.scenarios import SCENARIOS, scenario
+
+#: (kind, label, spec) of the full matrix; the rates are per targeted frame unless a time is given.
+FULL_MATRIX: tuple[tuple[str, str, str], ...] = (
+    ("none", "-", "drop=0"),
+    ("drop", "0.5 %", "drop=0.005"),
+    ("drop", "1 %", "drop=0.01"),
+    ("drop", "2 %", "drop=0.02"),
+    ("drop", "5 %", "drop=0.05"),
+    ("burst", "10 ms", "burst=10ms@1s"),
+    ("burst", "15 ms", "burst=15ms@1s"),
+    ("burst", "50 ms", "burst=50ms@1s"),
+    ("burst+clock", "50 ms", "burst[all]=50ms@1s"),
+    ("delay", "2 ms", "delay=2ms"),
+    ("delay", "5 ms", "delay=5ms"),
+    ("delay", "20 ms", "delay=20ms"),
+    ("jitter", "2+-2 ms", "delay=2ms~2ms"),
+    ("dup", "5 %", "dup=0.05"),
+    ("reorder", "5 %", "reorder=0.05"),
+    ("corrupt 1 bit", "1 %", "corrupt=0.01:1bits"),
+    ("corrupt 2 bits", "5 %", "corrupt=0.05:2bits"),
+    ("corrupt 4 bits", "5 %", "corrupt=0.05:4bits"),
+    ("corrupt+crc", "1 %", "corrupt=0.01:1bits:crc"),
+    ("masq", "1 %", "masq=0.01"),
+    ("masq", "5 %", "masq=0.05"),
+    ("masq torque", "5 %", "masq[torque]=0.05"),
+    ("flood", "2000/s", "flood=2000/s@0.5s-1s"),
+    ("flood starving", "8000/s 30 ms", "flood=8000/s@1s-1.03s:0x000"),
+    ("restart", "at 1 s", "restart@1s"),
+    ("restart", "down 20 ms", "restart@1s+20ms"),
+    ("mixed", "1 % each", "drop=0.01,dup=0.01,corrupt=0.01:2bits,masq=0.01,delay=1ms~1ms"),
+    # The actuator side: the firmware's TorqueCommand frames lost, delayed or corrupted on their way to the
+    # host (hold the last torque, zero it after ACTUATOR_TIMEOUT_PERIODS); see TORQUE_DIRECTION_KINDS.
+    ("drop torque", "2 %", "drop[torque]=0.02"),
+    ("burst torque", "50 ms", "burst[torque]=50ms@1s"),
+    ("delay torque", "2 ms", "delay[torque]=2ms"),
+    ("corrupt torque", "5 %", "corrupt[torque]=0.05:2bits"),
+)
+#: The reduced matrix CI runs in the guest (one scenario): each kind once.
+QUICK_MATRIX: tuple[tuple[str, str, str], ...] = (
+    ("none", "-", "drop=0"),
+    ("drop", "1 %", "drop=0.01"),
+    ("burst", "10 ms", "burst=10ms@0.5s"),
+    ("burst", "50 ms", "burst=50ms@0.5s"),
+    ("burst+clock", "50 ms", "burst[all]=50ms@0.5s"),
+    ("delay", "5 ms", "delay=5ms"),
+    ("jitter", "2+-2 ms", "delay=2ms~2ms"),
+    ("dup", "5 %", "dup=0.05"),
+    ("reorder", "5 %", "reorder=0.05"),
+    ("corrupt 1 bit", "2 %", "corrupt=0.02:1bits"),
+    ("corrupt 2 bits", "2 %", "corrupt=0.02:2bits"),
+    ("corrupt+crc", "2 %", "corrupt=0.02:1bits:crc"),
+    ("masq", "5 %", "masq=0.05"),
+    ("masq torque", "5 %", "masq[torque]=0.05"),
+    ("flood", "2000/s", "flood=2000/s@0.3s-0.6s"),
+    ("flood starving", "8000/s 30 ms", "flood=8000/s@0.5s-0.53s:0x000"),
+    ("restart", "down 20 ms", "restart@0.5s+20ms"),
+    ("drop torque", "2 %", "drop[torque]=0.02"),
+    ("burst torque", "50 ms", "burst[torque]=50ms@0.5s"),
+    ("corrupt torque", "5 %", "corrupt[torque]=0.05:2bits"),
+)
+QUICK_SCENARIOS = ("case3-matched",)
+FULL_SCENARIOS = ("case3-matched", "case1-tilt-position")
+#: Ladders of the limit search (ascending).
+DROP_LADDER = (0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.08)
+#: The drop-rate limit loses frames of every kind: the host's (sensors, command, SimClock: ``all``) and,
+#: where the spec parser supports it, the firmware's TorqueCommand on its way back (``torque``).
+DROP_LIMIT_TARGETS = ("all", "torque")
+#: Seeds of every drop-rate rung (all must balance).
+LIMIT_SEEDS = (1, 2, 3, 4, 5)
+DELAY_LADDER_MS = (1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0)
+#: Kinds whose false accepts must be 0 (every frame of theirs is built to be rejected).
+ZERO_FALSE_ACCEPT_KINDS = ("corrupt", "masq", "dup", "flood", "mixed")
+
+
+def spec_supported(spec: str) -> str | None:
+    """None if the fault-spec parser takes ``spec``, else its one-line reason.
+
+    The torque-direction items (``drop[torque]=...`` etc.) need the injector to act on the firmware's
+    frames too; a parser that rejects ``torque`` for that kind makes the campaign skip the row with the
+    reason printed, instead of failing the whole campaign.
+    """
+    from twmr.wire.faults import FaultSpec
+
+    try:
+        FaultSpec.parse(spec)
+    except UsageError as exc:
+        return str(exc)
+    return None
+
+
+def runnable(matrix: Sequence[tuple[str, str, str]],
+             skipped: Callable[[str, str], None] | None = None) -> list[tuple[str, str, str]]:  # fmt: skip
+    """The rows of ``matrix`` whose spec parses; ``skipped(spec, reason)`` hears of every other."""
+    out = []
+    for row in matrix:
+        why = spec_supported(row[2])
+        if why is None:
+            out.append(row)
+        elif skipped is not None:
+            skipped(row[2], why)
+    return out
+
+
+def drop_limit_spec(rate: float) -> str:
+    """The spec of one drop-rate rung: ``drop[T]=rate@1ms-`` for every target of DROP_LIMIT_TARGETS the parser takes.
+
+    From 1 ms on: the ENABLE that starts the run (t = 0) is not part of the experiment (a run whose ENABLE
+    was dropped never starts, which is not a loss of balance).
+    """
+    items = [f"drop[{t}]={rate:g}@1ms-" for t in DROP_LIMIT_TARGETS]
+    return ",".join(i for i in items if spec_supported(i) is None)
+
+
+@dataclass
+class Cell:
+    """One run of the matrix."""
+
+    kind: str
+    rate: str
+    spec: str
+    scenario: str
+    ts_ms: float
+    seed: int
+    report: dict[str, Any] = field(default_factory=dict)
+    mismatches: int = 0
+    steps: int = 0
+    wall_s: float = 0.0
+    error: str | None = None
+
+    def row(self) -> dict[str, object]:
+        r = self.report
+        inj = r.get("injector") or {}
+        fw = r.get("fw_rejects") or {}
+        return {
+            "kind": self.kind,
+            "rate": self.rate,
+            "spec": self.spec,
+            "scenario": self.scenario,
+            "ts_ms": self.ts_ms,
+            "seed": self.seed,
+            "injected": inj.get("injected", 0),
+            "must_reject": r.get("must_reject", 0),
+            "detected": r.get("detected", 0),
+            "fw_rejected": sum(fw.values()),
+            "false_accepts": r.get("false_accepts", 0),
+            "mismatches": self.mismatches,
+            "fault": r.get("fault_code"),
+            "time_to_fault_ms": None if r.get("time_to_fault_s") is None else round(r["time_to_fault_s"] * 1e3, 3),
+            "restart_detected": len(r.get("restarts_detected") or ()) >= len(r.get("restarts") or ()) > 0,
+            "balance_held": r.get("balance_held", False),
+            "max_tilt_rad": r.get("max_tilt_rad"),
+            "max_tilt_after_fault_rad": r.get("max_tilt_after_fault_rad"),
+            "torque_excursions": r.get("torque_excursions", 0),
+            # the actuator side (torque frames on their way to the host): frames the faults kept from the
+            # actuator, the host's rejections of them, and the times the actuator zeroed for want of a frame
+            "torque_lost": r.get("torque_lost", 0),
+            "torque_rejected_by_host": sum((r.get("host_rejects") or {}).values()),
+            "actuator_timeouts": r.get("actuator_timeouts", 0),
+            "crashes": r.get("firmware_crashes", 0),
+            "sanitizer_reports": r.get("sanitizer_reports", 0),
+            "steps": self.steps,
+            "wall_s": round(self.wall_s, 2),
+            "error": self.error,
+        }
+
+
+def design_for_ts(ts_ms: float, base: DesignFile | None = None) -> DesignFile:
+    """The default design (or ``base``) at another sample time."""
+    df = base or load_design()
+    return df if math.isclose(df.ts_s, ts_ms * 1e-3) else df.with_(ts_s=ts_ms * 1e-3)
+
+
+def asan_firmware_for(df: DesignFile) -> Path:
+    """The UBSan + ASan Linux firmware of ``df``, built with the firmware Makefile if needed (host side)."""
+    plain = firmware_for(df)  # generates the constants and builds the plain one
+    asan = plain.with_name("twmr-fw-linux-asan")
+    if plain == DEFAULT_FIRMWARE:
+        args = [str(asan)]
+    else:
+        from twmr.target import verify as verify
+
+        args = [f"BUILD={plain.parent}", f"CFG={verify.config_dir(df)}", str(asan)]
+    if not asan.exists() or asan.stat().st_mtime < plain.stat().st_mtime:
+        r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware"), *args], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise HilError(f"building {asan} failed: {r.stderr.strip()[-400:]}")
+    return asan
+
+
+@functools.cache
+def _cell_setup(ts_ms: float, scen_name: str) -> tuple[DesignFile, object, Path]:
+    """(design, fixed-point design, sanitizer firmware) of a scenario at a Ts, once per process."""
+    df = scenario_design(design_for_ts(ts_ms), scenario(scen_name))
+    return df, fixed_point_design(df), asan_firmware_for(df)
+
+
+def prepare(ts_list: Sequence[float], scenarios: Sequence[str]) -> dict[tuple[float, str], Path]:
+    """Build (on the host: a compiler in the emulated guest is slow) every firmware a campaign needs."""
+    out = {}
+    for ts_ms in ts_list:
+        for name in scenarios:
+            df = scenario_design(design_for_ts(ts_ms), scenario(name))
+            out[(ts_ms, name)] = asan_firmware_for(df)
+    return out
+
+
+def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 5.0, seed: int = 1,
+             duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None) -> Cell:  # fmt: skip
+    """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware."""
+    cell = Cell(kind, rate, spec, scen_name, ts_ms, seed)
+    scen = scenario(scen_name)
+    df, _, exe = _cell_setup(ts_ms, scen_name)
+    stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
+    t0 = time.monotonic()
+    try:
+        res = run_hil(
+            scen.name, design=df, plant_preset=df.plant, faults=spec, seed=seed, channel=channel, firmware=exe,
+            duration_s=duration_s, timeout_s=2.0,
+            log_path=log_dir / f"{stem}.log" if log_dir is not None else None,
+            events_path=log_dir / f"{stem}.faults.jsonl" if log_dir is not None else None,
+        )  # fmt: skip
+        cell.report = dict(res.faults or {})
+        cell.mismatches = res.mismatches
+        cell.steps = res.steps
+    except HilError as exc:
+        cell.error = str(exc)
+    cell.wall_s = time.monotonic() - t0
+    return cell
+
+
+def _slug(spec: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in spec)[:60]
+
+
+def run_matrix(matrix: Sequence[tuple[str, str, str]], scenarios: Sequence[str], *, ts_list: Sequence[float] = (5.0,),
+               seed: int = 1, duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None,
+               progress: Callable[[Cell], None] | None = None) -> list[Cell]:  # fmt: skip
+    """Every (matrix row, scenario, Ts) cell; a row whose spec the parser rejects is skipped, its reason printed."""
+    import sys
+
+    def skipped(spec: str, why: str) -> None:
+        print(f"twmr: skipping {spec!r}: {why} (needs the injector on the firmware's frames)", file=sys.stderr)
+
+    matrix = runnable(matrix, skipped)
+    cells = []
+    for ts_ms in ts_list:
+        for name in scenarios:
+            for kind, rate, spec in matrix:
+                cell = run_cell(kind, rate, spec, name, ts_ms=ts_ms, seed=seed, duration_s=duration_s,
+                                channel=channel, log_dir=log_dir)  # fmt: skip
+                cells.append(cell)
+                if progress is not None:
+                    progress(cell)
+    return cells
+
+
+@dataclass
+class Limit:
+    """The largest value of a ladder at which every run balanced (None: not even the first)."""
+
+    what: str
+    ts_ms: float
+    scenario: str
+    largest_ok: float | None
+    first_failing: float | None
+    runs: list[dict[str, object]] = field(default_factory=list)
+
+
+def search_limits(ts_list: Sequence[float], scen_name: str, *, seeds: Sequence[int] = LIMIT_SEEDS,
+                  duration_s: float = 3.0, channel: str = "vcan0",
+                  progress: Callable[[Cell], None] | None = None) -> list[Limit]:  # fmt: skip
+    """Per Ts: the largest drop rate (all ``seeds`` must balance) and the largest constant delay that balance."""
+    limits = []
+    for ts_ms in ts_list:
+        for what, ladder, make, runs_seeds in (
+            ("drop rate", DROP_LADDER, drop_limit_spec, seeds),
+            ("delay ms", DELAY_LADDER_MS, lambda v: f"delay={v:g}ms", seeds[:1]),
+        ):
+            lim = Limit(what, ts_ms, scen_name, None, None)
+            for v in ladder:
+                ok = True
+                for s in runs_seeds:
+                    cell = run_cell(what, f"{v:g}", make(v), scen_name, ts_ms=ts_ms, seed=s, duration_s=duration_s,
+                                    channel=channel)  # fmt: skip
+                    if progress is not None:
+                        progress(cell)
+                    lim.runs.append(cell.row())
+                    if not cell.report.get("balance_held") or cell.error or cell.mismatches:
+                        ok = False
+                        break
+                if not ok:
+                    lim.first_failing = v
+                    break
+                lim.largest_ok = v
+            limits.append(lim)
+    return limits
+
+
+def controller_delay_limit(ts_ms: float, scen_name: str, *, duration_s: float = 5.0,
+                           max_periods: int = 100) -> tuple[float | None, float | None]:  # fmt: skip
+    """The controller's own tolerance of a constant delay: the twin in simulation, no CAN, no watchdog.
+
+    The torque computed from the sample at t is applied at t + m Ts; the largest m Ts that still
+    balances (no fall, |tilt| < pi/4, final |tilt| < 0.1 rad) and the first that does not, in ms.
+    Host-side and quick; it says how far the watchdog's limit (N Ts) is from the loop's.
+    """
+    from collections import deque
+
+    from twmr.errors import SimulationDiverged
+    from twmr.mirror.twin import TwinController
+    from twmr.sim.sampled import simulate_sampled
+
+    df = scenario_design(design_for_ts(ts_ms), scenario(scen_name))
+    fx = fixed_point_design(df)
+    last_ok: float | None = None
+    for m in range(max_periods + 1):
+        twin = TwinController(fx)
+        fifo: deque[tuple[float, float]] = deque([(0.0, 0.0)] * m)
+
+        def delayed(raw, twin=twin, fifo=fifo):  # type: ignore[no-untyped-def]
+            fifo.append(twin(raw))
+            return fifo.popleft()
+
+        try:
+            res = simulate_sampled(plant(df.plant), scenario(scen_name), delayed, df.ts_s, duration_s=duration_s)
+            ok = abs(res.x[-1, 0]) < 0.1 and float(abs(res.x[:, 0]).max()) < math.pi / 4
+        except SimulationDiverged:
+            ok = False
+        if not ok:
+            return last_ok, m * ts_ms
+        last_ok = m * ts_ms
+    return last_ok, None
+
+
+def verdict(cells: Sequence[Cell]) -> list[str]:
+    """What is wrong with a campaign (empty = the requirements hold): false accepts, crashes, excursions..."""
+    bad = []
+    for c in cells:
+        r = c.row()
+        where = f"{c.scenario} Ts {c.ts_ms:g} ms {c.spec}"
+        if c.error:
+            bad.append(f"{where}: {c.error}")
+        if r["false_accepts"]:
+            bad.append(f"{where}: {r['false_accepts']} false accepts")
+        if r["mismatches"]:
+            bad.append(f"{where}: {r['mismatches']} firmware frames differ from the model")
+        if r["torque_excursions"]:
+            bad.append(f"{where}: {r['torque_excursions']} torque frames beyond the limit")
+        if r["crashes"] or r["sanitizer_reports"]:
+            bad.append(f"{where}: firmware crashed or a sanitizer reported")
+        if r["must_reject"] != r["detected"]:
+            bad.append(f"{where}: {r['must_reject']} frames built to be rejected, {r['detected']} rejected")
+        if "restart" in c.spec and not r["restart_detected"]:
+            bad.append(f"{where}: the firmware restart went unnoticed")
+    return bad
+
+
+def markdown_table(cells: Sequence[Cell]) -> str:
+    """The campaign as a Markdown table (docs/faults.md); the actuator-side columns are the last three."""
+    head = (
+        "scenario", "Ts ms", "fault", "rate", "injected", "built invalid", "rejected of those", "fw rejects",
+        "false accepts", "FAULT", "time to FAULT ms", "balance held", "max tilt after t0 rad", "frame mismatches",
+        "host rejects", "torque frames lost", "actuator timeouts",
+    )  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in cells:
+        r = c.row()
+        ttf = r["time_to_fault_ms"]
+        tilt = r["max_tilt_after_fault_rad"]
+        vals = (
+            c.scenario, f"{c.ts_ms:g}", f"`{c.spec}`" if c.kind != "none" else "none", c.rate, r["injected"],
+            r["must_reject"], r["detected"], r["fw_rejected"], r["false_accepts"],
+            r["fault"] or ("restart seen" if r["restart_detected"] else "-"),
+            "-" if ttf is None else f"{ttf:g}", "yes" if r["balance_held"] else "no",
+            "-" if tilt is None else f"{tilt:.3f}", r["mismatches"] if not c.error else f"error: {c.error}",
+            r["torque_rejected_by_host"], r["torque_lost"], r["actuator_timeouts"],
+        )  # fmt: skip
+        lines.append("| " + " | ".join(str(v) for v in vals) + " |")
+    return "\n".join(lines)
+
+
+#: ``controller_delay_limit`` per Ts: (largest delay that balances, first that does not), ms.
+DelayLimits = dict[float, tuple[float | None, float | None]]
+
+
+def limits_table(limits: Sequence[Limit], controller: DelayLimits | None = None) -> str:
+    """The limit search as a Markdown table; ``controller``: ``controller_delay_limit`` per Ts (ms)."""
+    head = ("Ts ms", "scenario", "largest drop rate that balances", "first failing",
+            "largest delay ms that balances", "first failing", "controller alone: delay ms ok / failing")  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by_ts: dict[float, dict[str, Limit]] = {}
+    for lim in limits:
+        by_ts.setdefault(lim.ts_ms, {})[lim.what] = lim
+
+    def fmt(v: float | None) -> str:
+        return "-" if v is None else f"{v:g}"
+
+    for ts_ms, d in by_ts.items():
+        cols = [d[w].scenario for w in d][:1] or ["-"]
+        for what in ("drop rate", "delay ms"):
+            found = d.get(what)
+            cols += [fmt(found.largest_ok if found else None), fmt(found.first_failing if found else None)]
+        ok, bad = (controller or {}).get(ts_ms, (None, None))
+        cols.append(f"{fmt(ok)} / {fmt(bad)}" if controller else "-")
+        lines.append(f"| {ts_ms:g} | " + " | ".join(cols) + " |")
+    return "\n".join(lines)
+
+
+def parse_ts_list(text: str) -> list[float]:
+    """``"5,10"`` -> [5.0, 10.0] (ms), each within the designs' supported 1..20 ms."""
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--ts wants sample times in ms separated by commas, e.g. 5,10; got {text!r}") from None
+    for v in vals:
+        if not 1.0 <= v <= 20.0:
+            raise UsageError(f"--ts {v:g} ms is outside the supported 1..20 ms")
+    if not vals:
+        raise UsageError("--ts is empty")
+    return vals
+
+
+def check_scenarios(names: Sequence[str]) -> list[str]:
+    for n in names:
+        if n not in SCENARIOS:
+            raise UsageError(f"unknown scenario {n!r}; see 'twmr scenarios'")
+    return list(names)

@@ -1,0 +1,191 @@
+"""A live Foxglove view of a HIL run: foxglove-sdk's WebSocket server, fed without ever delaying the loop.
+
+``LiveView`` is a ``twmr.hil.recording`` sink. The loop's hooks only append a
+record to a bounded queue (a deque: ``append`` and ``len`` are atomic under
+the GIL); when the queue is full the record is dropped and counted, so a
+slow or absent viewer can never block a step. A publisher thread wakes every
+``period_s``, decodes the records with the same ``Decoder`` as the MCAP
+writer (same topics, same schemas, same payloads) and hands them to the
+SDK's channels, whose server itself drops the oldest message per client
+when a client's backlog fills. When no client is subscribed, the thread
+discards the records without decoding them, and it publishes at most
+``max_rate_hz`` steps (and frames per CAN ID) per simulated second: the
+full-rate record is the MCAP file's job.
+
+The server binds to 127.0.0.1 unless told otherwise; ``url`` is the
+Foxglove app link for it. Inside the vcan guest the server runs inside the
+guest (see the README, "Watching a run live").
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from twmr.errors import UsageError
+from twmr.hil.recording import Decoder, Recorder, Sink, _FrameRec, _StepRec, all_schemas
+from twmr.wire import protocol as proto_mod
+
+
+class LiveView(Sink):
+    """The foxglove-sdk WebSocket server and its channels, with a publisher thread behind a bounded queue.
+
+    Parameters
+    ----------
+    port : TCP port (0: any free port; ``port`` then tells which).
+    host : address to bind (default localhost only).
+    name : the server name Foxglove shows.
+    queue_size : records held for the publisher before new ones are dropped.
+    period_s : how often the publisher drains the queue.
+    max_rate_hz : the most steps, and frames per CAN ID, published per simulated second; the rest are
+        dropped before they are decoded (a viewer needs no more, and decoding every record in the
+        publisher thread would take the loop's CPU: measured in bench/bench_recording.py). Events,
+        HostCommand, FwStatus and FwRejects frames (the mode timeline, faults, rejections) always go.
+    """
+
+    def __init__(
+        self,
+        port: int,
+        host: str = "127.0.0.1",
+        *,
+        name: str = "twmr",
+        queue_size: int = 8192,
+        period_s: float = 0.05,
+        max_rate_hz: float = 20.0,
+        announce: bool = True,
+    ) -> None:
+        import foxglove
+
+        self.ctx = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(
+                name=name, host=host, port=port, context=self.ctx, capabilities=[foxglove.Capability.Time]
+            )
+        except Exception as exc:  # the SDK raises its own error type on a busy port or a bad address
+            raise UsageError(f"cannot serve the live view on {host}:{port}: {exc}") from exc
+        self.host = host
+        self.port = int(self.server.port)
+        codec = proto_mod.protocol()
+        self.channels = {t: foxglove.Channel(t, schema=s, context=self.ctx) for t, s in all_schemas(codec).items()}
+        self.codec = codec
+        self.decoder = Decoder(codec)
+        self.t0_s = time.time()
+        self.queue: deque[tuple[str, Any]] = deque()
+        self.queue_size = queue_size
+        self.period_s = period_s
+        self.dropped = 0
+        self.min_dt_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
+        self._last_t: dict[object, float] = {}
+        self._always = {proto_mod.HOST_COMMAND_ID, proto_mod.FW_STATUS_ID, proto_mod.FW_REJECTS_ID}
+        self.published = 0
+        self._last_ns = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="twmr-liveview", daemon=True)
+        self._thread.start()
+        if announce:
+            print(f"twmr: live view on ws://{host}:{self.port} — open {self.url}", file=sys.stderr, flush=True)
+
+    @property
+    def url(self) -> str:
+        """The Foxglove app link that opens this server as a data source."""
+        return str(self.server.app_url() or f"ws://{self.host}:{self.port}")
+
+    # ------------------------------------------------------------ loop side ----
+    def open(self, t0_s: float) -> None:
+        self.t0_s = t0_s
+        self.decoder.t0_s = t0_s
+
+    def _put(self, item: tuple[str, Any]) -> None:
+        if len(self.queue) >= self.queue_size:
+            self.dropped += 1
+        else:
+            self.queue.append(item)
+
+    def frame(self, rec: _FrameRec) -> None:
+        self._put(("f", rec))
+
+    def step(self, rec: _StepRec) -> None:
+        self._put(("s", rec))
+
+    def event(self, t_s: float, kind: str, detail: str) -> None:
+        self._put(("e", (t_s, kind, detail)))
+
+    # ------------------------------------------------------- publisher side ----
+    def _subscribed(self) -> bool:
+        return any(ch.has_sinks() for ch in self.channels.values())
+
+    def _due(self, key: object, t: float) -> bool:
+        """Rate limit: is a record of ``key`` at simulated time ``t`` due (``max_rate_hz``)?"""
+        last = self._last_t.get(key)
+        if last is not None and 0 <= t - last < self.min_dt_s:
+            return False
+        self._last_t[key] = t
+        return True
+
+    def _publish(self, item: tuple[str, Any]) -> None:
+        kind, rec = item
+        if kind == "f":
+            t_sim, bus, fid, data, is_rx = rec
+            t = bus - self.t0_s if t_sim is None else t_sim
+            if fid not in self._always and not self._due(fid, t):
+                return
+            msgs = self.decoder.frame(t, bus, fid, data, is_rx)
+        elif kind == "s":
+            t = rec[0]
+            if not self._due("step", t):
+                return
+            msgs = self.decoder.step(rec)
+        else:
+            t = rec[0]
+            msgs = self.decoder.event(*rec)
+        ns = max(0, round((self.t0_s + t) * 1e9))
+        self._last_ns = ns
+        for topic, payload in msgs:
+            ch = self.channels[topic]
+            if ch.has_sinks():
+                ch.log(json.dumps(payload).encode(), log_time=ns)
+                self.published += 1
+
+    def _drain(self) -> None:
+        q = self.queue
+        if not self._subscribed():
+            q.clear()  # nobody watches: nothing to decode
+            return
+        n = len(q)
+        for _ in range(n):
+            self._publish(q.popleft())
+        if n:
+            self.server.broadcast_time(self._last_ns)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._drain()
+        self._drain()
+
+    def close(self) -> None:
+        """Publish what is queued, stop the thread and the server."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.server.stop()
+
+
+def open_recorder(
+    path: Path | None,
+    live_port: int | None = None,
+    live_host: str = "127.0.0.1",
+    **metadata: object,
+) -> Recorder | None:
+    """The Recorder of a run (None when neither a file nor a live view is asked for)."""
+    if path is None and live_port is None:
+        return None
+    sinks: list[Sink] = []
+    if live_port is not None:
+        sinks.append(LiveView(live_port, live_host, name=f"twmr hil {metadata.get('scenario', '')}".strip()))
+    return Recorder(path, metadata, sinks=sinks)

@@ -1,0 +1,140 @@
+"""A simulated ODrive axis on CANSimple: what the HIL rig puts on the bus in place of each wheel's motor driver.
+
+One ``SimulatedAxis`` per wheel, driven by the HIL loop's clock (seconds of
+simulated time, no wall clock):
+
+* **axis state machine**: IDLE at boot; Set_Axis_State CLOSED_LOOP_CONTROL
+  enters closed loop only without an active error (as ODrive refuses to arm
+  with one); Set_Axis_State IDLE disarms;
+* **controller mode**: Set_Controller_Mode; torque is applied only in
+  TORQUE_CONTROL with PASSTHROUGH input and in closed loop;
+* **torque**: Set_Input_Torque (float32 N*m at the motor), limited to the
+  motor torque limit (``[odrive] motor_torque_limit_nm``, ODrive's
+  ``torque_lim``);
+* **cyclic messages**: Get_Encoder_Estimates every ``encoder_msg_rate_ms``,
+  Heartbeat every 100 ms (ODrive's defaults otherwise);
+* **CAN watchdog**: every frame addressed to the node feeds it; in closed
+  loop, no frame for ``watchdog_timeout`` drops the axis to IDLE with
+  WATCHDOG_TIMER_EXPIRED in Axis_Error (cleared by Clear_Errors).
+
+The encoder estimates come from the plant's wheel angle and speed relative
+to the chassis through the gear ratio and direction, rounded to float32 as
+the ODrive's own float32 estimator holds them. The HIL integration (one
+simulated node per side inside the single loop) waits for the one-loop
+rewrite; this module is the node model it plugs in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from twmr.control.designfile import BusConfig
+from twmr.wire import odrive as odrive
+from twmr.wire.odrive import AxisError, AxisState, ControlMode, InputMode
+
+#: ODrive's default heartbeat period.
+HEARTBEAT_PERIOD_S = 0.1
+
+
+@dataclass
+class SimulatedAxis:
+    """One ODrive axis (node) on the bus; ``side`` is ``"left"`` or ``"right"`` (direction from the design)."""
+
+    bus: BusConfig
+    side: str
+    axis_state: int = AxisState.IDLE
+    axis_error: int = 0
+    control_mode: int = ControlMode.VOLTAGE_CONTROL
+    input_mode: int = InputMode.INACTIVE
+    input_torque_nm: float = 0.0
+    last_feed_s: float = 0.0
+    next_heartbeat_s: float = 0.0
+    next_encoder_s: float = 0.0
+    pos_turns: float = 0.0
+    vel_turns_s: float = 0.0
+    counts: dict[str, int] = field(default_factory=lambda: {"rx": 0, "ignored": 0, "watchdog_trips": 0})
+
+    def __post_init__(self) -> None:
+        if self.side not in ("left", "right"):
+            raise ValueError(f"side must be left or right, got {self.side!r}")
+
+    @property
+    def node_id(self) -> int:
+        """This axis' CANSimple node ID."""
+        return self.bus.left_node_id if self.side == "left" else self.bus.right_node_id
+
+    @property
+    def direction(self) -> int:
+        """+1 or -1: wheel forward -> motor positive."""
+        return self.bus.direction_left if self.side == "left" else self.bus.direction_right
+
+    # ------------------------------------------------------------------------- bus input ----
+    def on_frame(self, arbitration_id: int, data: bytes, t_s: float) -> bool:
+        """Handle a frame from the bus at time ``t_s``; returns whether it was addressed to this node."""
+        node, cmd = odrive.split_id(arbitration_id)
+        if node != self.node_id:
+            return False
+        self.counts["rx"] += 1
+        self.last_feed_s = t_s  # every frame to the node feeds its watchdog
+        if cmd == odrive.SET_AXIS_STATE and len(data) >= 4:
+            req = int.from_bytes(data[:4], "little")
+            if req == AxisState.IDLE:
+                self.axis_state = AxisState.IDLE
+            elif req == AxisState.CLOSED_LOOP_CONTROL and self.axis_error == 0:
+                self.axis_state = AxisState.CLOSED_LOOP_CONTROL
+        elif cmd == odrive.SET_CONTROLLER_MODE and len(data) == 8:
+            self.control_mode, self.input_mode = (int.from_bytes(data[i : i + 4], "little") for i in (0, 4))
+        elif cmd == odrive.SET_INPUT_TORQUE and len(data) == 8:
+            self.input_torque_nm = odrive.bits_f32(odrive.decode_set_input_torque(data))
+        elif cmd == odrive.CLEAR_ERRORS:
+            self.axis_error = 0
+        else:
+            self.counts["ignored"] += 1
+        return True
+
+    # ------------------------------------------------------------------------ time step ----
+    def set_wheel(self, angle_rad: float, speed_radps: float) -> None:
+        """The wheel's angle and speed relative to the chassis (the plant's), seen as motor turns and turns/s."""
+        k = self.direction * self.bus.gear_ratio / (2.0 * math.pi)
+        self.pos_turns = k * angle_rad
+        self.vel_turns_s = k * speed_radps
+
+    def poll(self, t_s: float) -> list[tuple[int, bytes]]:
+        """Advance to ``t_s``: run the watchdog, return the cyclic frames now due (encoder estimates, heartbeat)."""
+        if (
+            self.axis_state == AxisState.CLOSED_LOOP_CONTROL
+            and t_s - self.last_feed_s > self.bus.watchdog_timeout_s + 1e-12
+        ):
+            self.axis_state = AxisState.IDLE
+            self.axis_error |= AxisError.WATCHDOG_TIMER_EXPIRED
+            self.counts["watchdog_trips"] += 1
+        out: list[tuple[int, bytes]] = []
+        if t_s + 1e-12 >= self.next_encoder_s:
+            data = odrive.encode_encoder_estimates(odrive.f32_bits(self.pos_turns), odrive.f32_bits(self.vel_turns_s))
+            out.append((odrive.frame_id(self.node_id, odrive.GET_ENCODER_ESTIMATES), data))
+            self.next_encoder_s += round(self.bus.encoder_period_ms) * 1e-3
+        if t_s + 1e-12 >= self.next_heartbeat_s:
+            data = odrive.encode_heartbeat(self.axis_error, self.axis_state)
+            out.append((odrive.frame_id(self.node_id, odrive.HEARTBEAT), data))
+            self.next_heartbeat_s += HEARTBEAT_PERIOD_S
+        return out
+
+    # --------------------------------------------------------------------------- output ----
+    @property
+    def motor_torque_nm(self) -> float:
+        """Torque at the motor shaft: the input, limited, in closed-loop torque passthrough; else 0."""
+        if (
+            self.axis_state != AxisState.CLOSED_LOOP_CONTROL
+            or self.control_mode != ControlMode.TORQUE_CONTROL
+            or self.input_mode != InputMode.PASSTHROUGH
+            or not math.isfinite(self.input_torque_nm)
+        ):
+            return 0.0
+        lim = self.bus.motor_torque_limit_nm
+        return max(-lim, min(lim, self.input_torque_nm))
+
+    @property
+    def wheel_torque_nm(self) -> float:
+        """The torque this axis puts on its wheel (the plant's input C_L or C_R)."""
+        return self.direction * self.bus.gear_ratio * self.motor_torque_nm

@@ -1,0 +1,1 @@
+"""The firmware mirrored in Python: the bit-exact twin (scalar, batch), the firmware model (the oracle), constants."""

@@ -1,0 +1,1 @@
+"""The simulated robot: plant, disturbances, scenarios, sensor and IMU models, continuous and sampled runs, metrics."""
