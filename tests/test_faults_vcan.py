@@ -187,12 +187,10 @@ def test_the_quick_campaign_meets_the_requirements(tmp_path: Path):
     assert rows["drop=0"]["balance_held"] and rows["restart@0.5s+20ms"]["restart_detected"]
     # A babbler that wins every arbitration for 30 ms (6 periods) holds the sets back: WATCHDOG.
     assert rows["flood=8000/s@0.5s-0.53s:0x000"]["fault"] == "WATCHDOG"
-    # The actuator side (torque frames lost or corrupted on their way to the host), once the injector acts on
-    # the firmware's frames (run_matrix skips these rows, with the reason, while the parser refuses them):
-    # held for up to 2 N periods, never a FAULT, corrupted ones rejected by the host.
+    # The actuator side (torque frames lost or corrupted on their way to the host): the torque is held for up
+    # to 2 N periods, never a FAULT, corrupted frames rejected by the host; a longer loss zeroes it.
     for spec in ("drop[torque]=0.02", "corrupt[torque]=0.05:2bits"):
-        if spec in rows:
-            assert rows[spec]["balance_held"] and rows[spec]["fault"] is None, spec
-            assert rows[spec]["actuator_held_periods"] > 0, spec
-    if "burst[torque]=50ms@0.5s" in rows:
-        assert rows["burst[torque]=50ms@0.5s"]["actuator_zeroed"] == 1  # 10 periods > 2 N: the driver zeroes
+        assert rows[spec]["balance_held"] and rows[spec]["fault"] is None, spec
+        assert rows[spec]["torque_lost"] > 0, spec
+    assert rows["corrupt[torque]=0.05:2bits"]["torque_rejected_by_host"] > 0
+    assert rows["burst[torque]=50ms@0.5s"]["actuator_timeouts"] == 1  # 10 periods > 2 N: the driver zeroes

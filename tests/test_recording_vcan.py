@@ -51,7 +51,7 @@ def test_a_recorded_hil_run_reads_back_with_the_mcap_reader(tmp_path: Path) -> N
     assert rec.counts[TOPIC_FRAMES] == len(candump) == res.frames_sent + res.frames_received
     assert rec.counts[TOPIC_STATE] == rec.counts[TOPIC_TORQUE] == res.steps
     assert rec.metadata["twmr.run"]["design_sha256"] == res.design_sha256
-    assert replay(mcap_path).compared == res.steps and replay(mcap_path).mismatches == 0
+    assert replay(mcap_path).compared == res.steps + 1 and replay(mcap_path).mismatches == 0  # + DISABLE's zero
     sim = read_sim(mcap_path)
     assert (sim.x == res.x).all() and (sim.u == res.u).all()
     bus_times = [m["bus_time"]["sec"] + m["bus_time"]["nsec"] * 1e-9 for *_, m in iter_json(mcap_path, [TOPIC_FRAMES])]
