@@ -27,12 +27,14 @@ class ModelFirmware:
     """The firmware model as a bus node (see the module docstring)."""
 
     def __init__(self, fx: FixedPointDesign, channel: str, *, interface: str = "virtual", tamper: Tamper | None = None,
-                 die_at_step: int | None = None, reply_delay_s: float = 0.0) -> None:  # fmt: skip
+                 die_at_step: int | None = None, reply_delay_s: float = 0.0,
+                 die_after_step: int | None = None) -> None:  # fmt: skip
         self.fx = fx
         self.channel = channel
         self.interface = interface
         self.tamper = tamper
         self.die_at_step = die_at_step
+        self.die_after_step = die_after_step  # exits right after answering this step (between two steps)
         self.reply_delay_s = reply_delay_s
         self.name = f"model firmware on {interface}:{channel}"
         self.model = FirmwareModel(fx, clock_can=True)
@@ -70,6 +72,9 @@ class ModelFirmware:
                 time.sleep(self.reply_delay_s)
             for f, d in outs:
                 self._bus.send(can.Message(arbitration_id=f, data=d, is_extended_id=False))
+            if self.die_after_step is not None and outs and step >= self.die_after_step:
+                self._status = 7
+                break
         self._bus.shutdown()
 
     def alive(self) -> bool:

@@ -89,6 +89,13 @@ def test_a_firmware_that_dies_is_reported_with_its_status_and_step() -> None:
         _run(0.3, die_at_step=30, timeout_s=0.3)
 
 
+def test_a_firmware_that_dies_between_two_steps_is_reported_at_the_next_one() -> None:
+    ch = f"hil-loop-{next(_channels)}"
+    fw = ModelFirmware(_fx(SCEN), ch, die_after_step=30)
+    with pytest.raises(HilError, match=r"firmware exited with status 7\b.*at step 31"):
+        run_hil(SCEN, interface="virtual", channel=ch, firmware=fw, duration_s=0.3, timeout_s=0.3)
+
+
 def test_a_fall_in_a_plain_run_returns_the_result_with_the_instant() -> None:
     def tamper(step: int, outs: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
         # Answer every set with a valid, zero-torque frame: the robot falls.

@@ -267,6 +267,7 @@ class HilLoop:
                  on_step: Callable[[HilLoop, int, float], None] | None = None) -> None:  # fmt: skip
         self.bus = bus
         self.fw = firmware
+        self.fw_down = False  # True while the firmware is down: killed by the policy, or dead and reported
         self.fx = fx
         self.scen = scen
         self.mode = mode
@@ -357,6 +358,7 @@ class HilLoop:
         if self.fw is None:
             return
         self.fw.start()
+        self.fw_down = False
         self.model.reset()
         if isinstance(self.bus, FaultLayer):
             self.bus.receiver_reset()
@@ -372,8 +374,20 @@ class HilLoop:
         return summary
 
     def kill_firmware(self) -> None:
+        self.fw_down = True  # the policy's own kill (a restart): the oracle waits for the next boot
         if self.fw is not None and self.fw.alive():
             self._exited(self.fw.kill(), asked=True)
+
+    def _died(self, step: int) -> bool:
+        """A firmware that exited on its own since the last step is reported at this step (HilError in plain runs).
+
+        Checked before the exchange: otherwise a death between two steps leaves the oracle with nothing to
+        predict (it is fed only while the firmware lives) and the run would go on silently.
+        """
+        if self.fw is None or self.fw_down or self.fw.alive():
+            return False
+        self._missing(step, proto_mod.TORQUE_COMMAND_ID, b"")
+        return True
 
     # ------------------------------------------------------------------- the exchange ----
     def _feed(self, wire: list[Frame], expected: list[tuple[float, int, bytes]]) -> None:
@@ -419,8 +433,9 @@ class HilLoop:
     def _missing(self, step: int, fid: int, expected: bytes) -> None:
         t = step * self.ts
         why = f"no {proto_mod.frame_name(fid)} for step {step} (t = {t:.3f} s) within {self.timeout_s:g} s"
-        if self.fw is not None and not self.fw.alive():
+        if self.fw is not None and not self.fw_down and not self.fw.alive():
             why = f"{self.fw.describe_exit()} at step {step}"
+            self.fw_down = True
             self._exited(self.fw.kill(), asked=False)
         if not self.policy.record_errors:
             raise HilError(why if why.startswith("firmware") else f"timeout: {why}")
@@ -428,6 +443,8 @@ class HilLoop:
 
     def exchange(self, step: int) -> None:
         """Feed the wire to the oracle, then receive and compare every frame it predicts (strict matching)."""
+        if self._died(step):
+            return
         expected: list[tuple[float, int, bytes]] = []
         c0 = time.perf_counter()  # (clock reads are dear in an emulated guest: few of them)
         self._feed(self.bus.drain_wire(), expected)
@@ -519,6 +536,8 @@ class HilLoop:
         Frames answering other sets (stale, or the firmware's own zero torque) are skipped and their
         alive counter adopted; True when the answer came before ``deadline`` (wall clock).
         """
+        if self._died(step):
+            return False
         expected: list[tuple[float, int, bytes]] = []
         self._feed(self.bus.drain_wire(), expected)
         want = self.model.last_torque
