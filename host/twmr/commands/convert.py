@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from twmr.commands._common import check_input_file, check_output_file
+from twmr.commands.hil import LOG_SUFFIXES
 from twmr.errors import UsageError
 from twmr.hil.recording import convert, info
 
@@ -31,10 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.src.suffix not in (".log", ".asc", ".blf"):
+    if args.src.suffix not in LOG_SUFFIXES:
         raise UsageError(f"{args.src}: expected a .log (candump), .asc or .blf frame log")
     if args.dst.suffix != ".mcap":
         raise UsageError(f"{args.dst}: the output must be an .mcap file name")
+    check_input_file("IN", args.src, LOG_SUFFIXES)
+    check_output_file("OUT", args.dst, (".mcap",))
     n = convert(args.src, args.dst)
     counts = {t: c for t, c in info(args.dst).counts.items() if c}
     if args.json:

@@ -54,8 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from twmr.report.document import check_out_dir
     from twmr.report.thesis import STATUSES, build  # matplotlib loads only for this command
 
+    check_out_dir(Path(args.out))  # before any figure is computed
     res = build(Path(args.out), plant_preset=args.plant, quick=args.quick)
     if args.json:
         print(json.dumps({"files": res.files, "statuses": res.statuses}, indent=2))

@@ -39,6 +39,7 @@ from twmr import __version__
 from twmr.control.design import EtaBelowBoundWarning
 from twmr.errors import SimulationDiverged, UsageError
 from twmr.report.compare import THESIS_NUMBERS
+from twmr.report.document import check_out_dir
 from twmr.report.figures import save
 from twmr.report.tables import COLUMNS, controller_design
 from twmr.sim.continuous import SimResult, scenario_eta_bound, simulate, warn_if_eta_below_scenario_bound
@@ -912,8 +913,7 @@ class ThesisResult:
 
 def build(out_dir: Path, *, plant_preset: str = "thesis-eq-5.1", quick: bool = False) -> ThesisResult:
     """Regenerate chapter 5 into ``out_dir`` (see the module docstring)."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UsageError(f"--out {str(out_dir)!r} is a file, expected a folder")
+    check_out_dir(out_dir)
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
     ctx = Context(plant(plant_preset), out_dir, quick)
     sections: list[Section] = []
