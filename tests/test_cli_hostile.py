@@ -80,7 +80,8 @@ BAD_DESIGNS: dict[str, str] = {
 
 @dataclass(frozen=True)
 class Case:
-    """One hostile command line: argv (``{design}`` = a bad design file, ``{file}`` = a junk file)."""
+    """One hostile command line: argv (``{design}`` = a bad design file, ``{file}`` = a junk file,
+    ``{mcap}`` = junk named .mcap, ``{toml}`` = a TOML file that is no Monte Carlo sample or uncertainty)."""
 
     argv: tuple[str, ...]
     design: str | None = None
@@ -215,6 +216,33 @@ CASES: list[Case] = [
     _c("replay", "."),
     _c("replay", "{file}", "--scenario", "no-such-scenario"),
     _c("replay", "{file}", "--design", "missing.toml"),
+    # hil: recordings, the live view, Monte Carlo samples
+    _c("hil", "case3-matched", "--record", "out.txt"),
+    _c("hil", "case3-matched", "--record", "missing/x.mcap"),
+    _c("hil", "case3-matched", "--live", "abc"),
+    _c("hil", "case3-matched", "--live", "70000"),
+    _c("hil", "case3-matched", "--sample", "missing.toml"),
+    _c("hil", "case3-matched", "--sample", "{toml}"),  # found while reviewing: it booted the guest first
+    _c("hil", "case3-matched", "--sample", "{file}"),
+    _c("hil", "case3-matched", "--sample", "{toml}", "--faults", "drop=0.1"),
+    # convert
+    _c("convert", "missing.log", "out.mcap"),
+    _c("convert", "{mcap}", "out.mcap"),
+    _c("convert", "{file}", "out.mcap"),
+    _c("convert", "missing.log", "out.txt"),
+    # montecarlo
+    _c("montecarlo", "case3-matched", "-n", "0"),
+    _c("montecarlo", "case3-matched", "-n", "abc"),
+    _c("montecarlo", "no-such-scenario", "-n", "10"),
+    _c("montecarlo", "case3-matched", "-n", "10", "--uncertainty", "missing.toml"),
+    _c("montecarlo", "case3-matched", "-n", "10", "--uncertainty", "{toml}"),
+    _c("montecarlo", "case3-matched", "-n", "10", "--batch", "0"),
+    _c("montecarlo", "case3-matched", "-n", "10", "--scheduler", "http://x"),
+    _c("montecarlo", "case3-matched", "-n", "10", "--out", "{file}"),
+    _c("montecarlo", "case3-matched", "-n", "10", "--controller", "pid"),
+    # thesis
+    _c("thesis", "--out", "{file}"),
+    _c("thesis", "--plant", "segway"),
     # flash
     _c("flash", "missing.elf", "--dry-run", exit_code=6),
     _c("flash", "{file}", "--dry-run", exit_code=6),
@@ -257,6 +285,10 @@ WORK_ENTRY_POINTS = (
     ("twmr.hil.vm", "run_in_guest"),
     ("twmr.hil.vm", "ensure_installed"),
     ("twmr.target.flash", "run_flash"),
+    ("twmr.report.mcjob", "run_job"),
+    ("twmr.commands.montecarlo", "simulate_runs"),
+    ("twmr.report.thesis", "build"),
+    ("twmr.commands.convert", "convert"),
 )
 
 
@@ -330,7 +362,12 @@ def _materialise(case: Case, cwd: Path, scratch: Path) -> list[str]:
         design.write_text(BAD_DESIGNS[case.design])
     junk = scratch / "junk.bin"
     junk.write_bytes(b"\x7fELF not really\n" * 4)
-    return [a.replace("{design}", str(design)).replace("{file}", str(junk)) for a in case.argv]
+    mcap = scratch / "junk.mcap"
+    mcap.write_bytes(b"not an MCAP file\n" * 4)
+    toml = scratch / "other.toml"
+    toml.write_text("[x]\ny = 1\n")
+    subst = {"{design}": design, "{file}": junk, "{mcap}": mcap, "{toml}": toml}
+    return [str(subst[a]) if a in subst else a for a in case.argv]
 
 
 def _tree(path: Path) -> list[str]:

@@ -55,7 +55,8 @@ def test_all_formats_carry_the_same_frames(logs: dict[str, Path]) -> None:
     assert frames[".log"] == frames[".asc"] == frames[".blf"]
 
 
-@pytest.mark.parametrize(("src", "dst"), [(".asc", ".log"), (".log", ".asc"), (".log", ".blf"), (".blf", ".log")])
+@pytest.mark.parametrize(("src", "dst"), [(".asc", ".log"), (".log", ".asc"), (".log", ".blf"), (".blf", ".log"),
+                                        (".log", ".mcap"), (".blf", ".mcap")])
 def test_a_content_of_another_format_is_refused(logs: dict[str, Path], tmp_path: Path, src: str, dst: str) -> None:
     wrong = tmp_path / f"wrong{dst}"
     shutil.copy(logs[src], wrong)

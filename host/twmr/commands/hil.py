@@ -26,8 +26,9 @@ from twmr.hil.loop import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, sc
 from twmr.hil.vm import _check_channel
 from twmr.report.tables import COLUMNS, THESIS_TABLES
 from twmr.sim.continuous import warn_design_eta
+from twmr.sim.mcsample import load_sample
 from twmr.sim.metrics import evaluate
-from twmr.sim.plant import PRESETS
+from twmr.sim.plant import PRESETS, plant
 from twmr.sim.scenarios import SCENARIOS, scenario
 from twmr.wire.faults import FaultSpec
 from twmr.wire.protocol import Fault, Mode
@@ -267,6 +268,13 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("--faults needs --mode lockstep (in real time the firmware's own clock decides)")
         if args.no_firmware:
             raise UsageError("--faults needs a firmware the runner starts (--no-firmware is a board on the bus)")
+    if args.live is not None and not 0 <= args.live <= 65535:
+        raise UsageError(f"--live {args.live}: a TCP port is 0-65535 (0: any free one)")
+    if args.sample is not None:  # the whole sample is read and checked here, before any build or guest boot
+        if args.faults is not None:
+            raise UsageError("--sample and --faults cannot be combined")
+        check_input_file("--sample", args.sample, (".toml",))
+        load_sample(args.sample, plant(args.plant or df.plant), scenario(args.scenario))
     if args.build_only:
         print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
