@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import replace
 
 import control
 import numpy as np
@@ -77,6 +78,17 @@ def test_discrete_placement_puts_exp_p_ts() -> None:
 def test_g_gam_is_ts_times_identity_to_third_order(dd) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_allclose(dd.g_gam, TS * np.eye(2), atol=TS**3 * 100)
     np.testing.assert_allclose(dd.m, np.eye(2), atol=1e-3)
+
+
+def test_sampled_eta_limit_is_where_the_reaching_gain_reaches_two(dd) -> None:  # type: ignore[no-untyped-def]
+    """At eta = the limit the linearised contraction factor is exactly 2; it is delta (2/Ts - k)."""
+    limit = dd.sampled_eta_limit()
+    d = dd.cont
+    assert limit == pytest.approx(d.delta * (2.0 / TS - d.k_s), rel=1e-3)
+    at_limit = replace(dd, cont=replace(d, eta=limit))
+    assert at_limit.reaching_gain() == pytest.approx(2.0, rel=1e-12)
+    below = replace(dd, cont=replace(d, eta=0.9 * limit))
+    assert below.reaching_gain() < 2.0
 
 
 def test_position_and_yaw_columns_of_g_and_g_phi_are_exactly_zero(dd) -> None:  # type: ignore[no-untyped-def]

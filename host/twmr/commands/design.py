@@ -12,7 +12,6 @@ import numpy as np
 from twmr.commands._common import add_design_options, add_plant_options, build_plant, design_kwargs, make_design
 from twmr.control.design import SMOOTHINGS, OismcDesign
 from twmr.control.designfile import DesignFile, load_design
-from twmr.control.discrete import DiscreteDesign
 from twmr.errors import UsageError
 from twmr.fixedpoint.formats import fixed_point_design
 from twmr.sim.plant import STATE_NAMES
@@ -104,23 +103,11 @@ def _explicit_options(args: argparse.Namespace, parser_defaults: dict[str, objec
     return [f"--{k.replace('_', '-')}" for k, v in parser_defaults.items() if getattr(args, k, v) != v]
 
 
-def sampled_eta_limit(dd: DiscreteDesign) -> float:
-    """The largest eta for which the sampled relay still contracts s near s = 0 (``reaching_gain < 2``).
-
-    ``DiscreteDesign.reaching_gain`` is ``||G Gam M|| (k + eta/delta)`` with ``||G Gam M|| = Ts``, so the
-    limit is ``delta (2 / ||G Gam M|| - k)``: eta < delta (2/Ts - k), 1.99 at the default 5 ms.
-    """
-    d = dd.cont
-    lin = d.k_s + d.eta / d.delta
-    norm = dd.reaching_gain() / lin
-    return d.delta * (2.0 / norm - d.k_s)
-
-
 def firmware_report(df: DesignFile) -> dict[str, object]:
     """What ``twmr design --design F.toml --json`` prints: the design as the firmware runs it."""
     fpd = fixed_point_design(df)
     dd = fpd.dd
-    limit = sampled_eta_limit(dd)
+    limit = dd.sampled_eta_limit()
     cont = dd.cont
     return {
         "design_file": df.source,

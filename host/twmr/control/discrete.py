@@ -182,6 +182,17 @@ class DiscreteDesign:
         lin = d.k_s + (d.eta / d.delta if d.smoothing in ("relay", "saturation", "tanh") else 0.0)
         return float(np.linalg.norm(self.g_gam @ self.m, 2)) * lin
 
+    def sampled_eta_limit(self) -> float:
+        """The largest eta for which the sampled relay still contracts s near s = 0 (``reaching_gain < 2``).
+
+        ``reaching_gain`` is ``||G Gam M|| (k + eta/delta)`` with ``||G Gam M|| = Ts``, so the limit is
+        ``delta (2 / ||G Gam M|| - k)``: eta < delta (2/Ts - k), 1.99 at the default 5 ms. Beyond it the
+        sampled relay overshoots s = 0 every step and chatters.
+        """
+        d = self.cont
+        norm = float(np.linalg.norm(self.g_gam @ self.m, 2))
+        return d.delta * (2.0 / norm - d.k_s)
+
     def to_dict(self) -> dict[str, object]:
         """JSON-friendly summary."""
         return {

@@ -51,6 +51,7 @@ from twmr.report.variants import (
     build_scenario,
     classify,
     design_dict,
+    discrete_design_for,
     for_scenario,
     prepare_c_harness,
     run_job,
@@ -751,7 +752,7 @@ def _robustness(cfg: CompareConfig, by_slot: dict[tuple[str, ...], Outcome]) -> 
         "xi_norm": "|xi(t)| = a for xi = [a sin t, -a cos t] (the thesis' shape, both wheels)",
         "bound": "eta >= |GBD| a + rho = a + 0.1 (G = pinv(B), so GB = I)",
     }
-    out["discrete_reaching_limit_eta"] = df.delta * (2.0 / df.ts_s - df.k)
+    out["discrete_reaching_limit_eta"] = discrete_design_for(df).sampled_eta_limit()
     out["scenario"] = cfg.map_scenario
     return out
 
