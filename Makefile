@@ -50,6 +50,7 @@ lint: format-check
 ## format-check: the firmware's one C style (.clang-format)
 C_FORMATTED := firmware/core/fw.c firmware/core/fw.h firmware/core/mode.c firmware/core/mode.h \
 	firmware/core/oismc.c firmware/core/oismc.h firmware/core/proto.c firmware/core/proto.h \
+	firmware/core/estimator.c firmware/core/estimator.h \
 	firmware/ports/linux/main.c
 format-check:
 	clang-format-14 --dry-run --Werror $(C_FORMATTED)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -240,6 +242,37 @@ def test_closed_loop_with_imu_and_estimator_balances_case3_matched() -> None:
     rep = imuloop.compare(DF, "case3-matched", seed=0)
     rel = dict(zip(rep["states"], rep["relative_change"], strict=True))  # type: ignore[call-overload]
     assert rep["estimator_saturations"] == 0 and rep["max_abs_pitch_error_rad"] < 0.02
-    for state in ("tilt", "tilt_rate", "velocity", "yaw", "yaw_rate"):
-        assert abs(rel[state]) < 0.10, (state, rel)
-    assert rel["position"] < 0.25  # the accelerometer offset leans the robot: see the report
+    assert abs(float(imuloop.run_with_imu(DF, "case3-matched", seed=0).result.x[-1, 0])) < 0.01  # balanced
+    for state in rep["states"]:  # type: ignore[attr-defined]
+        assert abs(rel[state]) < 0.10, (state, rel)  # issue 12's target, every state (bench/bench_estimator_iae.py)
+
+
+def test_the_accelerometer_angle_takes_out_the_acceleration_seen_through_cos_pitch() -> None:
+    """At 0.3 rad while the wheels accelerate at -5 m/s^2 (case 3's catch), meas is the pitch to 5 mrad.
+
+    Without the A (1 - cos) / g term it was 0.023 rad off here (and case 3's position IAE +11.5 %); what
+    is left is the third-order series' s^2 standing for pitch^2 in that term."""
+    ts, r_m = DF.ts_s, est.design(DF).r_m
+    a_mps2, tilt = -5.0, 0.3
+    dsum = round(2 * a_mps2 * ts / r_m / 2.0**-9)  # d(speed_left + speed_right) over one period, LSB
+    assert dsum == -128
+    dx = (0.0, 0.0, 0.0, dsum / 2 * 2.0**-9 * r_m / ts, 0.0, 0.0)  # the wheel acceleration, no pitch acceleration
+    imu = ImuModel(Params(), ts, ideal=True, mount_height_m=est.design(DF).h_m)
+    sample = imu.sample((tilt, 0.0, 0.0, 0.0, 0.0, 0.0), dx)
+    take_all = dataclasses.replace(CFG, k1=1 << CFG.s_k1, k2=0)  # theta = meas: the measurement alone
+    st = est.EstState(theta=round(tilt * 2**28), sum_prev=0, primed=1)
+    est.step(take_all, st, sample, dsum // 2, dsum // 2, est.EstOutput())
+    uncorrected = abs(a_mps2 / 9.81 * (1 - math.cos(tilt)))
+    assert uncorrected > 0.02
+    assert st.theta * 2.0**-28 == pytest.approx(tilt, abs=uncorrected / 4)
+
+
+def test_the_twins_constants_are_the_c_headers() -> None:
+    """estimator.h's formats, constants and flags against the twin's (one truth, read, not copied twice)."""
+    text = (CORE / "estimator.h").read_text()
+    defs = {m[0]: int(m[1]) for m in re.findall(r"^#define (EST_\w+) \(?(\d+)u?(?: << \d+)?\)?", text, re.M)}
+    flags = {m[0]: 1 << int(m[1]) for m in re.findall(r"^#define (EST_FLAG_\w+) \(1u << (\d+)\)", text, re.M)}
+    assert defs["EST_THETA_FRAC"] == est.THETA_FRAC and defs["EST_BIAS_FRAC"] == est.BIAS_FRAC
+    assert defs["EST_PITCH_FRAC"] == est.PITCH_FRAC and defs["EST_THIRD_Q32"] == est.THIRD_Q32
+    twin_flags = {f"EST_{n}": v for n, v in vars(est).items() if n.startswith("FLAG_")}
+    assert flags == twin_flags and len(flags) == 7

@@ -13,10 +13,10 @@
 
 #include "estimator_config.h" /* generated: the maps' shifts EST_S_* (compile-time constants) */
 
-#define EST_THETA_FRAC 28 /* pitch state: Q28 rad */
-#define EST_BIAS_FRAC 16  /* bias states and corrected rates: 2^-16 gyro LSB */
-#define EST_PITCH_FRAC 13 /* pitch_raw: 2^-13 rad (docs/interfaces.md) */
-#define EST_SIXTH_Q32 715827883 /* round(2^32 / 6) */
+#define EST_THETA_FRAC 28        /* pitch state: Q28 rad */
+#define EST_BIAS_FRAC 16         /* bias states and corrected rates: 2^-16 gyro LSB */
+#define EST_PITCH_FRAC 13        /* pitch_raw: 2^-13 rad (docs/interfaces.md) */
+#define EST_THIRD_Q32 1431655765 /* round(2^32 / 3) */
 
 #define EST_FLAG_THETA (1u << 0)
 #define EST_FLAG_S (1u << 1)
@@ -30,17 +30,17 @@
  * rounding shift (EST_S_* of estimator_config.h, one per map); each shift keeps
  * the worst-case accumulator below 2^62. */
 typedef struct {
-    int32_t c_dt;   /* rate -> pitch increment over Ts (EST_S_DT) */
-    int32_t c_dv;   /* d(speed sum) -> sin(pitch) (EST_S_ACC) */
-    int32_t c_dr;   /* d(rate) -> sin(pitch) (EST_S_ACC) */
-    int32_t c_ax;   /* acc_x -> sin(pitch) (EST_S_ACC) */
-    int32_t k1;     /* pitch gain (EST_S_K1) */
-    int32_t k2;     /* bias gain (EST_S_K2) */
-    int32_t c_rate; /* corrected rate -> pitch_rate_raw, 2^-10 rad/s (EST_S_RATE) */
-    int32_t c_yaw;  /* corrected yaw gyro -> yaw_rate_raw, 2^-10 rad/s, eq. 3.39 sign (EST_S_YAW) */
-    int32_t c_ye;   /* speed difference -> expected yaw gyro (EST_S_YE) */
-    int32_t kz;     /* yaw bias gain (EST_S_KZ) */
-    int32_t bias_max; /* |bias| limit, 2^-16 gyro LSB */
+    int32_t c_dt;        /* rate -> pitch increment over Ts (EST_S_DT) */
+    int32_t c_dv;        /* d(speed sum) -> sin(pitch) (EST_S_ACC) */
+    int32_t c_dr;        /* d(rate) -> sin(pitch) (EST_S_ACC) */
+    int32_t c_ax;        /* acc_x -> sin(pitch) (EST_S_ACC) */
+    int32_t k1;          /* pitch gain (EST_S_K1) */
+    int32_t k2;          /* bias gain (EST_S_K2) */
+    int32_t c_rate;      /* corrected rate -> pitch_rate_raw, 2^-10 rad/s (EST_S_RATE) */
+    int32_t c_yaw;       /* corrected yaw gyro -> yaw_rate_raw, 2^-10 rad/s, eq. 3.39 sign (EST_S_YAW) */
+    int32_t c_ye;        /* speed difference -> expected yaw gyro (EST_S_YE) */
+    int32_t kz;          /* yaw bias gain (EST_S_KZ) */
+    int32_t bias_max;    /* |bias| limit, 2^-16 gyro LSB */
     uint32_t design_tag; /* EST_DESIGN_TAG of the matching header */
 } est_config;
 

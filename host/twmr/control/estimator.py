@@ -6,9 +6,9 @@ budget of the IMU (``twmr.sim.imu``) and the design's sample time:
 
     rate   = G (gyro_y - b)                                     gyro with the bias removed (rad/s)
     pitch- = pitch + Ts rate                                    predict
-    s      = (R dV/Ts + (R + h) d(rate)/Ts - f_x) / g           sin(pitch) from the accelerometer,
+    s      = (A - f_x) / g,  A = R dV/Ts + (R + h) d(rate)/Ts   sin(pitch) from the accelerometer,
                                                                 the wheel and pitch accelerations removed
-    meas   = s + s^3 / 6                                        asin, to third order
+    meas   = s + s^2 (s / 6 - (A / g) / 2)                      asin, and A's cos(pitch), to third order
     pitch  = pitch- + k1 (meas - pitch-)                        correct
     b      = b + k2 (meas - pitch-)
 
@@ -19,6 +19,13 @@ above the axle, G the gyro LSB. The outputs are the controller's IMU inputs
 in the wire units of docs/interfaces.md: ``pitch_raw`` (2^-13 rad),
 ``pitch_rate_raw`` (the bias-corrected gyro, 2^-10 rad/s), ``yaw_rate_raw``
 (2^-10 rad/s, -gyro_z: eq. 3.39's yaw sign).
+
+The accelerometer feels the acceleration along its x axis, A cos(pitch) and
+not A (``twmr.sim.imu.specific_force``), so sin(pitch) = s - (A / g)(1 - cos(pitch)):
+with 1 - cos = s^2 / 2 and A / g = s - fa (fa = -f_x / g), meas = s + s^2 (fa - 2 s / 3) / 2.
+Without that term the estimate leaned by up to 0.01 rad while the robot caught
+case 3's 0.3 rad start (A ~ -5 m/s^2), and the bias estimate took that in:
+position IAE +11.5 % against the ideal pitch, +1.8 % with it (docs/stm32.md).
 
 Fixed point (``firmware/core/estimator.c`` mirrors ``step`` line for line):
 pitch in Q28 rad (int32), the bias in 2^-16 gyro LSB (int32), every
@@ -50,8 +57,8 @@ THETA_FRAC = 28
 BIAS_FRAC = 16
 #: Accumulators stay below 2^ACC_BITS (int64 with headroom for the rounding add).
 ACC_BITS = 62
-#: 1/6 in Q32 for the asin's cubic term.
-SIXTH_Q32 = round(2**32 / 6)
+#: 1/3 in Q32 for the tilt correction and the asin's cubic term (``EST_THIRD_Q32``).
+THIRD_Q32 = round(2**32 / 3)
 INT32_MAX = 2**31 - 1
 INT16_MAX = 2**15 - 1
 
@@ -181,6 +188,8 @@ def quantise(ed: EstimatorDesign) -> EstConfig:
     bias_max = math.floor(math.radians(BIAS_MAX_DPS) / rate_unit)
     if not 0 < bias_max <= INT32_MAX:
         raise CodegenError(f"estimator bias limit {BIAS_MAX_DPS} dps does not fit the bias format")
+    if 2**15 * abs(c_ax) + 2 ** (s_acc - 1) >= 2 ** (30 + s_acc):  # est_step's |fa| < 2^30 (4 g full scale)
+        raise CodegenError("the accelerometer's full scale exceeds the estimator's 4 g (fa) range")
     for n in (s_dt, s_acc, s_k1, s_k2, s_rate, s_yaw, s_ye, s_kz):
         if n < 1:
             raise CodegenError("an estimator map needs a shift of at least 1")
@@ -268,11 +277,10 @@ def step(cfg: EstConfig, st: EstState, imu: ImuSample, speed_left_raw: int, spee
     else:
         dsum = 0
         drate = 0
-    s = round_shift(dsum * cfg.c_dv + drate * cfg.c_dr + imu.acc_x * cfg.c_ax, cfg.s_acc)
-    s = _clamp(s, 1 << THETA_FRAC, st, FLAG_S)
+    fa = round_shift(imu.acc_x * cfg.c_ax, cfg.s_acc)
+    s = _clamp(round_shift(dsum * cfg.c_dv + drate * cfg.c_dr, cfg.s_acc) + fa, 1 << THETA_FRAC, st, FLAG_S)
     s2 = round_shift(s * s, THETA_FRAC)
-    s3 = round_shift(s2 * s, THETA_FRAC)
-    meas = s + round_shift(s3 * SIXTH_Q32, 32)
+    meas = s + round_shift(s2 * (fa - 2 * round_shift(s * THIRD_Q32, 32)), THETA_FRAC + 1)
     if st.primed:
         pred = st.theta + round_shift(rate * cfg.c_dt, cfg.s_dt)
         e = meas - pred
