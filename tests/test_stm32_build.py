@@ -145,3 +145,63 @@ def test_reset_path_reaches_the_clock_setup_on_qemus_stm32f405(image: Path) -> N
     cfg = pll[-1]
     assert (cfg & 0x3F, (cfg >> 6) & 0x1FF, (cfg >> 16) & 3, (cfg >> 24) & 0xF) == (16, 336, 0, 7)
     assert writes[-1] == ("RCC", 0x000, 0x0100_0000)  # PLLON
+
+
+# ---------------------------------------------------------------------------- bus profiles ----
+def _map_inputs(map_file: Path) -> set[str]:
+    """Object files the linker loaded (the map's LOAD lines)."""
+    return {Path(m).name for m in re.findall(r"^LOAD (\S+\.o)$", map_file.read_text(), re.M)}
+
+
+def _local_symbol_sizes(elf: Path) -> dict[str, int]:
+    nm = subprocess.run(["arm-none-eabi-nm", "-S", str(elf)], capture_output=True, text=True, check=True).stdout
+    return {p[3]: int(p[1], 16) for p in (ln.split() for ln in nm.splitlines()) if len(p) == 4}
+
+
+@pytest.fixture(scope="module")
+def odrive_image(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The image of design/odrive.toml (bus profile odrive), its constants generated into the build folder."""
+    build = tmp_path_factory.mktemp("stm32-odrive")
+    res = make(build, DESIGN="design/odrive.toml")
+    assert res.returncode == 0, res.stderr + res.stdout
+    assert "(bus profile odrive)" in res.stdout
+    return build / "twmr-stm32f405.elf"
+
+
+def test_odrive_profile_image_links_the_estimator_and_the_cansimple_codec(odrive_image: Path, image: Path) -> None:
+    loaded = _map_inputs(odrive_image.with_suffix(".map"))
+    assert {"estimator.o", "odrive.o", "cfg_estimator_config.o", "cfg_oismc_config.o", "fw.o"} <= loaded
+    assert not {"estimator.o", "odrive.o", "cfg_estimator_config.o"} & _map_inputs(image.with_suffix(".map"))
+    res = make(odrive_image.parent, "size-json", DESIGN="design/odrive.toml")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["profile"]["name"] == "odrive" and doc["ok"]
+    objs = doc["profile"]["objects"]
+    assert objs["estimator.o"]["object_bytes"] > 500 and objs["odrive.o"]["object_bytes"] > 500
+    if "est_step" in (flash.REPO_ROOT / "firmware/core/fw.c").read_text():  # the ODrive core calls them: kept
+        assert objs["estimator.o"]["in_image_bytes"] > 500 and objs["odrive.o"]["in_image_bytes"] > 0
+    assert not [h for h in doc["controller"]["helpers"] if "aeabi_f" in h or "aeabi_d" in h]
+
+
+def test_odrive_profile_image_carries_its_own_design_and_admits_both_axes(odrive_image: Path, image: Path) -> None:
+    cfg_dir = odrive_image.parent / "config"
+    bid = build_id_of(read_elf(odrive_image))
+    assert bid.design_hash == flash.committed_design_hash(cfg_dir) != flash.committed_design_hash()
+    assert "#define BUS_PROFILE BUS_PROFILE_ODRIVE" in (cfg_dir / "bus_config.h").read_text()
+    # the acceptance filter list: the robot's ID block, plus one 32-ID block per ODrive node
+    twmr_filters = _local_symbol_sizes(image)["rx_filters"]
+    assert _local_symbol_sizes(odrive_image)["rx_filters"] == 3 * twmr_filters
+
+
+def test_the_ports_cansimple_id_layout_is_the_host_codecs() -> None:
+    from twmr.wire import odrive
+
+    text = (PORT / "main.c").read_text()
+    m = re.search(r"^#define ODRIVE_CMD_ID_BITS (\d+)u$", text, re.M)
+    assert m and int(m.group(1)) == odrive.CMD_ID_BITS
+
+
+def test_a_missing_design_is_a_one_line_make_error(tmp_path: Path) -> None:
+    res = make(tmp_path, DESIGN="design/no-such.toml")
+    assert res.returncode != 0
+    assert "DESIGN=design/no-such.toml" in res.stderr and "Traceback" not in res.stderr

@@ -13,6 +13,7 @@
 #include <stdint.h>
 
 #include "board.h"
+#include "bus_config.h" /* the design's bus profile (generated) */
 #include "build_id.h"
 #include "bxcan.h"
 #include "clock.h"
@@ -42,9 +43,29 @@ static fw_state fw;
  * then counts a stray frame in the block as WrongId, exactly as on the
  * Linux port; frames of other nodes on the bus never wake the CPU. One
  * 16-bit mask filter, one bank. */
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+#include "odrive.h"
+/* CANSimple frame ID = node_id << 5 | cmd_id (twmr.wire.odrive.CMD_ID_BITS; tests/test_stm32_build.py reads both) */
+#define ODRIVE_CMD_ID_BITS 5u
+#define ODRIVE_NODE_MASK (0x7FFu & ~((1u << ODRIVE_CMD_ID_BITS) - 1u))
+#endif
 static const bxcan_filter rx_filters[] = {
     {TWMR_ID_BLOCK_BASE, TWMR_ID_BLOCK_MASK},
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+    /* CANSimple: each axis' 32-ID block node_id << 5 | cmd_id (Heartbeat, Get_Encoder_Estimates, ...) */
+    {ODRIVE_LEFT_NODE_ID << ODRIVE_CMD_ID_BITS, ODRIVE_NODE_MASK},
+    {ODRIVE_RIGHT_NODE_ID << ODRIVE_CMD_ID_BITS, ODRIVE_NODE_MASK},
+#endif
 };
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+_Static_assert(ODRIVE_HEARTBEAT_FRAME_ID < (1u << ODRIVE_CMD_ID_BITS) &&
+                   ODRIVE_GET_ENCODER_ESTIMATES_FRAME_ID < (1u << ODRIVE_CMD_ID_BITS),
+               "the DBC's CANSimple command IDs are the low ODRIVE_CMD_ID_BITS of a frame ID");
+_Static_assert(ODRIVE_LEFT_NODE_ID <= 0x3Fu && ODRIVE_RIGHT_NODE_ID <= 0x3Fu, "CANSimple node IDs are 6 bits");
+_Static_assert(((ODRIVE_LEFT_NODE_ID << ODRIVE_CMD_ID_BITS) & TWMR_ID_BLOCK_MASK) != TWMR_ID_BLOCK_BASE &&
+                   ((ODRIVE_RIGHT_NODE_ID << ODRIVE_CMD_ID_BITS) & TWMR_ID_BLOCK_MASK) != TWMR_ID_BLOCK_BASE,
+               "an ODrive node's IDs must not fall into the robot's own ID block");
+#endif
 _Static_assert((TWMR_HOST_COMMAND_FRAME_ID & TWMR_ID_BLOCK_MASK) == TWMR_ID_BLOCK_BASE &&
                    (TWMR_IMU_FRAME_ID & TWMR_ID_BLOCK_MASK) == TWMR_ID_BLOCK_BASE &&
                    (TWMR_WHEEL_LEFT_FRAME_ID & TWMR_ID_BLOCK_MASK) == TWMR_ID_BLOCK_BASE &&

@@ -76,6 +76,8 @@ def main() -> int:
     ap.add_argument("--controller", required=True, help="controller_only.elf")
     ap.add_argument("--probe", required=True, help="size_probe.o")
     ap.add_argument("--objects", nargs="+", required=True, help="the controller's objects (oismc.o, oismc_config.o)")
+    ap.add_argument("--profile", default="TWMR", help="the design's bus profile (BUS_PROFILE of bus_config.h)")
+    ap.add_argument("--profile-objects", nargs="*", default=[], help="the objects the profile adds (odrive)")
     ap.add_argument("--cross", default="arm-none-eabi-", help="tool prefix")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -125,6 +127,18 @@ def main() -> int:
         "types": sizes,
         "budget": {"code_plus_constants_bytes": CODE_BUDGET, "ram_bytes": RAM_BUDGET},
     }
+    # What the profile adds: each object's own size, and how much of it the image keeps (--gc-sections drops
+    # what nothing calls).
+    image_syms = {name: size for name, _k, size, _a in symbols(nm_tool, args.image)}
+    added = {}
+    for obj in args.profile_objects:
+        mine = defined_names(nm_tool, [obj])
+        sz = berkeley(size_tool, obj)
+        added[obj.rsplit("/", 1)[-1]] = {
+            "object_bytes": sz["text"] + sz["data"],
+            "in_image_bytes": sum(s for n, s in image_syms.items() if n in mine),
+        }
+    report["profile"] = {"name": args.profile.lower(), "objects": added}
     ok_code = code + const < CODE_BUDGET
     ok_ram = ram < RAM_BUDGET
     report["ok"] = ok_code and ok_ram
@@ -132,11 +146,13 @@ def main() -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     else:
-        print(f"image {args.image}")
+        print(f"image {args.image} (bus profile {args.profile.lower()})")
         print(
             f"  text {image['text']:7d}  data {image['data']:5d}  bss {image['bss']:6d}   "
             f"(flash {image['text'] + image['data']} B, static RAM {image['data'] + image['bss']} B)"
         )
+        for name, obj in added.items():
+            print(f"  profile object {name}: {obj['object_bytes']} B compiled, {obj['in_image_bytes']} B kept in the image")
         print("controller alone (oismc_reset + oismc_step, --gc-sections link):")
         for name, size in sorted(functions.items()):
             print(f"  {size:6d}  {name}")
