@@ -152,7 +152,9 @@ def main() -> int:
             f"(flash {image['text'] + image['data']} B, static RAM {image['data'] + image['bss']} B)"
         )
         for name, obj in added.items():
-            print(f"  profile object {name}: {obj['object_bytes']} B compiled, {obj['in_image_bytes']} B kept in the image")
+            print(
+                f"  profile object {name}: {obj['object_bytes']} B compiled, {obj['in_image_bytes']} B kept in the image"
+            )
         print("controller alone (oismc_reset + oismc_step, --gc-sections link):")
         for name, size in sorted(functions.items()):
             print(f"  {size:6d}  {name}")
