@@ -248,6 +248,8 @@ CASES: list[Case] = [
     _c("flash", "{file}", "--dry-run", exit_code=6),
     _c("flash", "--baud", "0", "--dry-run"),
     _c("flash", "--probe", "jlink"),
+    _c("flash", "--design", "missing.toml", "--dry-run"),
+    _c("flash", "--design", "{design}", "--dry-run", design="ts-string"),
 ]
 # Every bad design file through the command that only reads and checks it.
 CASES += [_c("codegen", "--check", "--design", "{design}", design=name) for name in BAD_DESIGNS]

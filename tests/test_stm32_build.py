@@ -205,3 +205,13 @@ def test_a_missing_design_is_a_one_line_make_error(tmp_path: Path) -> None:
     res = make(tmp_path, DESIGN="design/no-such.toml")
     assert res.returncode != 0
     assert "DESIGN=design/no-such.toml" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_flash_takes_the_odrive_image_with_its_design_and_refuses_it_without(odrive_image: Path, image: Path) -> None:
+    from twmr import cli
+
+    design = str(flash.REPO_ROOT / "design/odrive.toml")
+    assert cli.main(["flash", "--design", design, "--dry-run", "--json", str(odrive_image)]) == 0
+    with pytest.raises(flash.FlashError, match="committed design"):
+        flash.check_image(odrive_image)
+    assert cli.main(["flash", "--design", design, "--dry-run", str(image)]) != 0  # the twmr image is another design

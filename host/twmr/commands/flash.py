@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import tempfile
 from pathlib import Path
 
+from twmr.control.designfile import load_design
 from twmr.errors import UsageError
+from twmr.fixedpoint import codegen as codegen
 from twmr.target import flash as flash
 
 
@@ -36,9 +39,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "image",
         nargs="?",
         type=Path,
-        default=flash.DEFAULT_IMAGE,
+        default=None,
         metavar="IMAGE",
-        help="the firmware ELF (default: %(default)s)",
+        help="the firmware ELF (default: firmware/ports/stm32f4/build/twmr-stm32f405.elf)",
+    )
+    p.add_argument(
+        "--design",
+        metavar="FILE.toml",
+        help="the design the image was built from, e.g. design/odrive.toml (make -C firmware/ports/stm32f4 "
+        "DESIGN=FILE.toml); its design hash replaces the committed one, and IMAGE defaults to that build's "
+        "firmware/ports/stm32f4/build/<name>/twmr-stm32f405.elf",
     )
     p.add_argument("--probe", choices=flash.PROBES, default="stlink", help="programmer to use (default: %(default)s)")
     p.add_argument(
@@ -62,7 +72,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.baud <= 0:
         raise UsageError(f"--baud must be positive, got {args.baud}")
-    checked = flash.check_image(args.image, need_bin=args.probe in ("stlink", "serial"))
+    image = args.image or flash.DEFAULT_IMAGE
+    with tempfile.TemporaryDirectory() as tmp:
+        generated_dir = None
+        if args.design:
+            # the design's generated constants, for its design hash (twmr codegen's bytes, in memory)
+            df = load_design(args.design)
+            generated_dir = Path(tmp)
+            codegen.write(codegen.generate(df), generated_dir)
+            if args.image is None:
+                image = flash.PORT_DIR / "build" / Path(args.design).stem / flash.DEFAULT_IMAGE.name
+        checked = flash.check_image(image, generated_dir=generated_dir, need_bin=args.probe in ("stlink", "serial"))
+    args.image = image
     argv = flash.flash_command(
         checked, args.probe, port=args.port, baud=args.baud, openocd_interface=args.openocd_interface
     )
