@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -16,6 +17,31 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
     request.node.user_properties.append(("seed", SEED))
     return np.random.default_rng(SEED)
 
+
+#: Set to the reason (e.g. TWMR_NO_CC="a docs-only runner without gcc") to let ``requires_cc`` tests skip.
+NO_CC_ENV = "TWMR_NO_CC"
+
+
+def c_compiler() -> str | None:
+    """The host C compiler the C-vs-Python suites build with (gcc, else cc), or None."""
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """``requires_cc``: without a C compiler the test errors (the C-vs-twin proofs must not vanish quietly).
+
+    Only a run that says it has no compiler, with the reason in TWMR_NO_CC, skips them instead.
+    """
+    if item.get_closest_marker("requires_cc") is None or c_compiler() is not None:
+        return
+    reason = os.environ.get(NO_CC_ENV, "").strip()
+    if reason:
+        pytest.skip(f"no C compiler, and {NO_CC_ENV} says why: {reason}")
+    pytest.fail(
+        f"this test needs a C compiler (gcc or cc on PATH: apt-get install gcc); a run without one must say so "
+        f"with {NO_CC_ENV}=<reason>",
+        pytrace=False,
+    )
 
 
 def _required_markers() -> set[str]:

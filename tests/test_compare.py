@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import warnings
 from pathlib import Path
 from typing import Any
@@ -139,18 +138,16 @@ def test_json_discrete_and_twin_agree_with_simulate_sampled(built: dict[str, Any
 
 
 @pytest.mark.slow
+@pytest.mark.requires_cc
 def test_json_marks_refusals_skips_and_counts_c_mismatches(built: dict[str, Any]) -> None:
     doc = built["doc"]
     w12 = doc["sweeps"]["word"]["case3-matched"]["twin"]["12"]
     assert w12["status"] == "refused" and w12["reason"]
     assert "0.5" not in doc["sweeps"]["ts"]["case3-matched"]["twin"]  # the twin starts at 1 ms
     hil = doc["scenarios"]["case3-matched"]["variants"]["hil"]
-    assert hil["status"] in {"skipped", "ok", "not-settled", "unstable", "failed"}
-    if hil["status"] == "skipped":
-        assert hil["reason"]
+    assert hil["status"] == "skipped" and hil["reason"]  # SMALL says --vm never: the HIL variant cannot run
     c = doc["scenarios"]["case3-matched"]["variants"]["twin"]["extra"]["c_core"]
-    if shutil.which("gcc"):
-        assert c["mismatches"] == 0 and c["steps"] == 3001
+    assert c["mismatches"] == 0 and c["steps"] == 3001, c  # the C core replays the twin's run (requires_cc)
     rounding = doc["scenarios"]["case3-matched"]["variants"]["twin"]["extra"]["rounding"]
     assert 0 < rounding["max_abs_torque_err_nm"] < 0.01
     assert set(doc["analysis"]["sentences"]) == {"ts", "q", "firmware"}

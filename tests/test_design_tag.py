@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -26,7 +25,7 @@ def _compile(src: Path, header_dir: Path) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, check=False)  # fmt: skip
 
 
-@pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc to compile the generated C")
+@pytest.mark.requires_cc
 def test_the_config_table_compiles_only_with_its_own_header(tmp_path: Path) -> None:
     df = load_design()
     mine = _write(tmp_path / "mine", generate(df))

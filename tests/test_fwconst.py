@@ -27,13 +27,14 @@ ENUMS = {
     "mode_request_t": "MODE_REQ_",
     "proto_rx_t": "PROTO_RX_",
 }
+#: Tests reading the headers with the compiler (``requires_cc``: a missing gcc errors, it never skips).
+needs_cc = pytest.mark.requires_cc
 
 
 @pytest.fixture(scope="module")
 def c_values(tmp_path_factory: pytest.TempPathFactory) -> dict[str, int]:
     cc = shutil.which("gcc") or shutil.which("cc")
-    if cc is None:
-        pytest.skip("no C compiler (gcc) to read the headers with")
+    assert cc is not None  # requires_cc (conftest) errors first without one
     names = list(fwconst.SOURCES.values())
     for enum_name in ENUMS:
         names += list(fwconst.enum(enum_name))
@@ -47,11 +48,13 @@ def c_values(tmp_path_factory: pytest.TempPathFactory) -> dict[str, int]:
     return {k: int(v) for k, v in (ln.split() for ln in out.splitlines())}
 
 
+@needs_cc
 def test_every_constant_read_from_the_headers_is_what_the_compiler_sees(c_values: dict[str, int]) -> None:
     for py_name, c_name in fwconst.SOURCES.items():
         assert getattr(fwconst, py_name) == c_values[c_name], f"{py_name} (read) vs {c_name} (compiled)"
 
 
+@needs_cc
 def test_the_reject_classes_follow_the_c_enum_in_order(c_values: dict[str, int]) -> None:
     members = sorted((v, k) for k, v in fwconst.enum("proto_reject_t").items() if k != "PROTO_REJ_CLASSES")
     assert tuple(k.removeprefix("PROTO_REJ_").lower() for _, k in members) == fwconst.REJECT_CLASSES
@@ -59,6 +62,7 @@ def test_the_reject_classes_follow_the_c_enum_in_order(c_values: dict[str, int])
     assert fwmodel.REJECT_CLASSES is fwconst.REJECT_CLASSES
 
 
+@needs_cc
 @pytest.mark.parametrize(
     ("enum_name", "py_enum"),
     [("fw_mode_t", proto_mod.Mode), ("fw_fault_t", proto_mod.Fault), ("mode_request_t", proto_mod.ModeRequest)],
@@ -69,6 +73,7 @@ def test_the_python_enums_are_the_c_enums(c_values: dict[str, int], enum_name: s
     assert c == {m.name: int(m.value) for m in py_enum}  # type: ignore[attr-defined]
 
 
+@needs_cc
 def test_the_models_receive_slots_are_the_c_ones(c_values: dict[str, int]) -> None:
     ids = {"COMMAND": proto_mod.HOST_COMMAND_ID, "IMU": proto_mod.IMU_ID, "WHEEL_LEFT": proto_mod.WHEEL_LEFT_ID,
            "WHEEL_RIGHT": proto_mod.WHEEL_RIGHT_ID, "CLOCK": proto_mod.SIM_CLOCK_ID}  # fmt: skip

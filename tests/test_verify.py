@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import subprocess
 
 import numpy as np
@@ -28,7 +27,8 @@ from twmr.target.verify import (
     verify,
 )
 
-pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is required")
+#: The C-vs-twin suite: a missing gcc errors (conftest), it never skips quietly.
+pytestmark = pytest.mark.requires_cc
 DESIGNS = {"w32": "design/default.toml", "w16": "design/word16.toml"}
 
 
