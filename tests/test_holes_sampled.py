@@ -188,7 +188,7 @@ def test_the_pulse_response_tells_one_sample_late_and_half_a_sample_apart() -> N
     x = _pulse_run(K0)
     late = _pulse_response(len(x), K0 + 1)
     assert np.abs(x - late).max() > 1e3 * 1e-8 * np.abs(x).max()
-    phi_h, gamma_h = _phi_gamma(TS / 2)
+    _, gamma_h = _phi_gamma(TS / 2)
     half = gamma_h @ PULSE  # the state at t_k0 + Ts had the pulse acted over [t_k0 + Ts/2, t_k0 + Ts) only
     assert np.abs(x[K0 + 1] - half).max() > 0.1 * np.abs(x[K0 + 1]).max()
 
