@@ -81,7 +81,8 @@ def test_a_stale_extra_frame_is_a_mismatch_not_a_silent_skip() -> None:
         return [*outs, *outs] if step == 10 else outs  # the torque frame of step 10 twice
 
     res, _ = _run(0.2, tamper=tamper)
-    assert res.mismatches >= 1 and res.mismatch_examples[0].step == 11
+    # One mismatch, at the step the copy arrived in: it takes no later frame's place (test_holes_lockstep.py).
+    assert res.mismatches == 1 and res.mismatch_examples[0].step == 11
 
 
 def test_a_firmware_that_dies_is_reported_with_its_status_and_step() -> None:

@@ -471,6 +471,14 @@ class HilLoop:
                 self._host_frame(Frame(fid, data, self.t_now, "masq"))
                 continue
             t, efid, edata = expected[i]
+            if fid == efid and data != edata and _behind(data, edata):
+                # A copy of a frame already answered (a duplicate, a late replay): a mismatch that takes no
+                # prediction's place, or every later frame would be compared, and applied, one step late.
+                self._mismatch(step, edata, data, "stale")
+                self._from_firmware(Frame(fid, data, t), step)
+                if self.policy.stop_on_mismatch:
+                    return
+                continue
             i += 1
             if (fid, data) != (efid, edata):
                 self._mismatch(step, edata, data, "differs from the model")
@@ -846,6 +854,12 @@ class HilLoop:
         rep.max_abs_s = float(np.abs(self.ss[:steps]).max() * s_scale) if steps else 0.0
         rep.balance_held = (rep.fell_t_s is None and rep.fault_t_s is None and rep.diverged_at_step is None
                             and steps == self.n and rep.max_tilt_rad < math.pi / 4)  # fmt: skip
+
+
+def _behind(data: bytes, expected: bytes) -> bool:
+    """Whether ``data``'s alive counter is 1..MaxDeltaCounter behind ``expected``'s: a frame sent before it."""
+    got, want = data[1] & 0xF if len(data) > 1 else e2e.COUNTER_INVALID, expected[1] & 0xF
+    return got != e2e.COUNTER_INVALID and 0 < e2e.counter_delta(got, want) <= e2e.MAX_DELTA_COUNTER
 
 
 def _crc_ok(codec: proto_mod.TwmrProtocol, f: Frame) -> bool:
