@@ -207,7 +207,11 @@ def test_sampled_loop_is_deterministic_and_balances_case_1(dd) -> None:  # type:
     np.testing.assert_array_equal(runs[0].raw, runs[1].raw)
     assert np.abs(runs[0].x[-1]).max() < 0.05
     assert iae(runs[0]).shape == (6,)
-    assert isinstance(RawInput(*runs[0].raw[0].tolist()), RawInput)
+    # Each stored raw row is the sensor model's reading of the state stored beside it (with the setpoints).
+    sm = SensorModel(dd.plant.params.r_m, dd.plant.params.d_m)
+    for k in (0, 1, len(runs[0].t) // 2, len(runs[0].t) - 1):
+        want = sm.measure(runs[0].x[k], *sc.setpoints.at(float(runs[0].t[k])))
+        assert RawInput(*runs[0].raw[k].tolist()) == want, k
 
 
 def test_sampled_loop_matches_the_continuous_simulator_closely(dd) -> None:  # type: ignore[no-untyped-def]

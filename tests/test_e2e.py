@@ -75,12 +75,13 @@ def test_any_single_bit_flip_is_detected(payload: bytes, data_id: int, counter: 
     assert not e2e.check(data_id, frame)
 
 
-@given(payloads, data_ids, data_ids, counters)
-def test_frame_under_another_data_id_is_detected(payload: bytes, id_a: int, id_b: int, counter: int):
+@given(payloads, data_ids, st.integers(1, 0xFF), counters)
+def test_frame_under_another_data_id_is_detected(payload: bytes, id_a: int, low_bits: int, counter: int):
+    # A CRC8 cannot separate every pair of IDs; those that differ in the low byte only it always does
+    # (drawn that way, so every example checks it; a random pair differs in the low byte alone 1/256 of the time).
+    id_b = id_a ^ low_bits
     frame = e2e.protect(id_a, payload, counter)
-    # A CRC8 cannot separate every pair of IDs; those that differ in the low bits only it always does.
-    if id_a != id_b and (id_a ^ id_b) < 0x100:
-        assert not e2e.check(id_b, frame)
+    assert not e2e.check(id_b, frame)
 
 
 def test_counter_15_fails_the_check_even_with_a_matching_crc():

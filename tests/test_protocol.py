@@ -210,10 +210,14 @@ def test_masqueraded_frame_fails_under_the_other_id(proto: protocol.TwmrProtocol
 
 
 def test_decode_dispatches_every_fw_frame(proto: protocol.TwmrProtocol):
-    assert isinstance(proto.decode(TORQUE_COMMAND_ID, proto.encode_torque(0, 0, 1, 2, 3)), protocol.TorqueFrame)
-    assert isinstance(proto.decode(FW_STATUS_ID, proto.encode_status(0, 1, 0, 3, 4, 5)), protocol.StatusFrame)
-    assert isinstance(proto.decode(FW_TELEMETRY_ID, proto.encode_telemetry(0, 0, 1, 2)), protocol.TelemetryFrame)
-    assert isinstance(proto.decode(FW_REJECTS_ID, proto.encode_rejects(0, (1, 2, 3, 4, 5, 6))), protocol.RejectsFrame)
+    # Each ID reaches its own decoder: the values come back in that message's fields (a type check would not
+    # see two messages decoded with each other's layout).
+    assert proto.decode(TORQUE_COMMAND_ID, proto.encode_torque(5, 6, 1, -2, 3)) == protocol.TorqueFrame(5, 6, 1, -2, 3)
+    assert proto.decode(FW_STATUS_ID, proto.encode_status(4, 1, 2, 3, 4, 5)) == protocol.StatusFrame(4, 1, 2, 3, 4, 5)
+    assert proto.decode(FW_TELEMETRY_ID, proto.encode_telemetry(3, 7, -1, 2)) == protocol.TelemetryFrame(3, 7, -1, 2)
+    assert proto.decode(FW_REJECTS_ID, proto.encode_rejects(2, (1, 2, 3, 4, 5, 6))) == protocol.RejectsFrame(
+        2, 1, 2, 3, 4, 5, 6
+    )
 
 
 def test_generated_c_is_deterministic_and_committed():

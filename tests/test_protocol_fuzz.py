@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from twmr.control.designfile import load_design
 from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.fwconst import CLOCK_MAX_ADVANCE
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
 from twmr.wire import e2e as e2e
 from twmr.wire import protocol as protocol
@@ -35,6 +36,28 @@ def _model(clock_can: bool = True) -> FirmwareModel:
     return FirmwareModel(_FX, clock_can=clock_can)
 
 
+def _data_id(fid: int) -> int:
+    return PROTO.data_ids[protocol.frame_name(fid)]
+
+
+#: The frames the firmware range-checks, and the host's decoders with it ("range-checked like the firmware").
+RANGE_CHECKED = {"HostCommand", "Imu", "WheelLeft", "WheelRight"}
+
+
+def _in_dbc_range(fid: int, data: bytes) -> bool:
+    """Every signal of a range-checked frame within its DBC [minimum, maximum] (cantools decodes the raw values)."""
+    name = protocol.frame_name(fid)
+    if name not in RANGE_CHECKED:
+        return True
+    raw = PROTO.decode_raw(fid, data)
+    for sig in PROTO.messages[name].signals:
+        if sig.name not in ("Crc", "Counter"):
+            lo, hi = round(sig.minimum / sig.scale), round(sig.maximum / sig.scale)
+            if not lo <= raw[sig.name] <= hi:
+                return False
+    return True
+
+
 def _seed(fid: int) -> int:
     return e2e.data_id_seed(PROTO.data_ids[protocol.frame_name(fid)])
 
@@ -47,12 +70,21 @@ def _protect(fid: int, data: bytes, counter: int) -> bytes:
 
 
 @settings(max_examples=3000, deadline=None)
-@given(ANY_ID, PAYLOAD)
-def test_any_bytes_decode_or_raise_a_protocol_error(fid: int, data: bytes):
+@given(ANY_ID, PAYLOAD, FRAME8, st.booleans(), st.integers(0, 14))
+def test_any_bytes_decode_or_raise_a_protocol_error(fid: int, data: bytes, frame8: bytes, protect: bool,
+                                                    counter: int):  # fmt: skip
+    # Half the examples are protected frames of a known ID: random bytes alone decode 1 time in ~4000, which
+    # would leave the assertions below to a handful of examples.
+    known = protocol.frame_name(fid) in PROTO.data_ids
+    if protect and known:
+        data = _protect(fid, frame8, counter)
+    valid = known and len(data) == 8 and data[1] & 0xF != 0xF and e2e.check(_data_id(fid), data)
     try:
         frame = PROTO.decode(fid, data)
-    except protocol.ProtocolError:
+    except protocol.ProtocolError as exc:
+        assert not valid or not _in_dbc_range(fid, data), (hex(fid), data.hex(), exc)
         return
+    assert valid and _in_dbc_range(fid, data)
     # Whatever decodes is an 8-byte frame with a valid counter and the CRC of its own data ID.
     assert len(data) == 8 and data[1] & 0xF != 0xF
     assert e2e.check(PROTO.data_ids[protocol.frame_name(fid)], data)
@@ -90,8 +122,14 @@ def test_the_reference_receiver_accepts_exactly_the_valid_successors(frames: lis
     """accepted <=> consumed ID, CRC right, counter the successor (or first), values in range."""
     model = _model()
     last: dict[int, int] = {}
+    clock_ref: int | None = None  # the tick of the last accepted SimClock
     consumed = {0x100, 0x102, 0x103, 0x104, 0x108}
     for fid, data, counter, protect in frames:
+        if fid == 0x108 and clock_ref is not None and data[7] & 1:
+            # Half the clock frames advance by the edges of the window (random ticks never land in 1..1000).
+            edges = (0, 1, 2, CLOCK_MAX_ADVANCE - 1, CLOCK_MAX_ADVANCE, CLOCK_MAX_ADVANCE + 1, -1, data[5] * 4)
+            tick = (clock_ref + edges[data[6] % len(edges)]) & 0xFFFFFFFF
+            data = data[:2] + tick.to_bytes(4, "little") + data[6:]
         frame = _protect(fid, data, counter % 15) if protect and fid in consumed else data
         v = model.check(fid, frame)
         verdict = "ok" if not v.rejected else REJECT_CLASSES[v.reject or 0]
@@ -109,7 +147,12 @@ def test_the_reference_receiver_accepts_exactly_the_valid_successors(frames: lis
             assert verdict == f"{status.value}_counter"
             continue
         if fid == 0x108:
-            assert verdict in ("ok", "out_of_range")  # the clock's range is its advance: model state
+            # The clock's range is its advance from the last accepted tick: 1..CLOCK_MAX_ADVANCE (the first sets it).
+            tick = int.from_bytes(frame[2:6], "little")
+            advance = None if clock_ref is None else (tick - clock_ref) & 0xFFFFFFFF
+            ok = advance is None or 1 <= advance <= CLOCK_MAX_ADVANCE
+            assert verdict == ("ok" if ok else "out_of_range"), (tick, clock_ref)
+            clock_ref = tick if ok else clock_ref
             continue
         try:
             PROTO.decode(fid, frame)  # the host's decoders apply the same DBC ranges

@@ -121,15 +121,14 @@ def test_relay_matches_s_over_norm_plus_delta_within_its_lsb_bound(fx: FixedPoin
     check()
 
 
-@pytest.mark.parametrize("s", [0, 1, -1, 2**14 - 1, 2**14, -(2**14), 2**14 + 1, 2**20, -(2**30)])
-def test_relay_edge_values_keep_the_divisor_positive(fx: FixedPointDesign, s: int) -> None:
+def test_relay_edge_values_keep_the_divisor_positive(fx: FixedPointDesign) -> None:
     wmax = (1 << (fx.word_bits - 1)) - 1
-    if abs(s) > wmax:
-        pytest.skip("outside this word length")
-    st_ = _relay_case(fx, s, 0)
-    assert st_.den >= 1
-    assert st_.phi[0] * s >= 0 and (s != 0 or st_.phi[0] == 0)  # a tiny s may truncate to phi = 0
-    assert st_.phi[1] == 0
+    edges = [0, 1, -1, 2**14 - 1, 2**14, -(2**14), 2**14 + 1, 2**20, -(2**30), wmax, -wmax]
+    for s in (v for v in edges if abs(v) <= wmax):  # the edges of this word length, no skip
+        st_ = _relay_case(fx, s, 0)
+        assert st_.den >= 1, s
+        assert st_.phi[0] * s >= 0 and (s != 0 or st_.phi[0] == 0), s  # a tiny s may truncate to phi = 0
+        assert st_.phi[1] == 0, s
 
 
 def test_sign_smoothing_gives_zero_at_zero_and_unit_vectors_elsewhere() -> None:

@@ -180,13 +180,19 @@ def test_vm_dir_override(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Non
 
 
 @pytest.mark.parametrize("script", ["install.sh", "run-in-guest.sh"])
-def test_scripts_parse_and_are_shellcheck_clean(script: str) -> None:
+def test_scripts_are_executable_and_parse(script: str) -> None:
     path = VM_DIR / script
     assert os.access(path, os.X_OK), f"{path} is not executable"
     subprocess.run(["bash", "-n", str(path)], check=True)
-    if shutil.which("shellcheck"):
-        r = subprocess.run(["shellcheck", str(path)], capture_output=True, text=True, check=False)
-        assert r.returncode == 0, r.stdout
+
+
+@pytest.mark.parametrize("script", ["install.sh", "run-in-guest.sh"])
+def test_scripts_are_shellcheck_clean(script: str) -> None:
+    # A visible skip where shellcheck is missing (apt-get install shellcheck), not an assert that silently never ran.
+    if shutil.which("shellcheck") is None:
+        pytest.skip("shellcheck is not installed (apt-get install shellcheck)")
+    r = subprocess.run(["shellcheck", str(VM_DIR / script)], capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stdout
 
 
 def test_run_in_guest_sh_usage_errors_exit_125() -> None:
