@@ -21,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from twmr.fixedpoint import f32q as f32q
 from twmr.hil.loop import refs_raw
 from twmr.mirror.twin import round_shift_u
 from twmr.sim.batchplant import BatchSensors, quantise16, quantise32
@@ -193,3 +194,37 @@ def test_the_imu_accelerometer_saturates_at_both_ends() -> None:
 )  # fmt: skip
 def test_the_twins_unsigned_shift_rounds_half_up(v: int, shift: int, want: int) -> None:
     assert round_shift_u(v, shift) == want
+
+
+# ---------------------------------------------------------------- float32 <-> Q (ODrive profile) ----
+ONE = f32q.scale_for(1.0)
+
+
+def _bits(x: float) -> int:
+    return int(np.float32(x).view(np.uint32))
+
+
+@pytest.mark.parametrize(
+    ("v", "want"),
+    [(2**24 + 1, 2.0**24), (2**24 + 3, 2.0**24 + 4), (-(2**24 + 1), -(2.0**24)), (-(2**24 + 3), -(2.0**24 + 4)),
+     (2**25 + 2, 2.0**25), (2**25 + 6, 2.0**25 + 8), (2**24 + 2, 2.0**24 + 2), (2**31 - 1, 2.0**31)],
+)  # fmt: skip
+def test_f32q_encode_rounds_a_tie_to_the_even_float32(v: int, want: float) -> None:
+    assert f32q.encode(v, ONE) == _bits(want)
+
+
+@pytest.mark.parametrize(
+    ("x", "want"),
+    [(0.5, 1), (-0.5, -1), (1.5, 2), (-1.5, -2), (2.5, 3), (-2.5, -3), (1000.5, 1001), (-1000.5, -1001),
+     (float(np.nextafter(np.float32(2.5), np.float32(0))), 2), (INT16_MAX + 0.25, INT16_MAX),
+     (-(INT16_MAX + 0.25), -INT16_MAX)],
+)  # fmt: skip
+def test_f32q_decode_rounds_a_tie_away_from_zero(x: float, want: int) -> None:
+    assert float(np.float32(x)) == x  # exact in float32: the value decoded is the one written here
+    assert f32q.decode(_bits(x), ONE, INT16_MAX) == (f32q.Status.OK, want)
+
+
+@pytest.mark.parametrize("x", [INT16_MAX + 0.5, -(INT16_MAX + 0.5), 1e6, -1e6])
+def test_f32q_decode_refuses_what_rounds_beyond_the_limit(x: float) -> None:
+    # Beyond +-limit is a rejection the firmware counts (RANGE), not a saturation.
+    assert f32q.decode(_bits(x), ONE, INT16_MAX) == (f32q.Status.RANGE, 0)

@@ -73,7 +73,7 @@ def _protect(fid: int, data: bytes, counter: int) -> bytes:
 @given(ANY_ID, PAYLOAD, FRAME8, st.booleans(), st.integers(0, 14))
 def test_any_bytes_decode_or_raise_a_protocol_error(fid: int, data: bytes, frame8: bytes, protect: bool,
                                                     counter: int):  # fmt: skip
-    # Half the examples are protected frames of a known ID: random bytes alone decode 1 time in ~4000, which
+    # Half the examples are protected frames of a known ID: random bytes alone decode ~1 time in 5000, which
     # would leave the assertions below to a handful of examples.
     known = protocol.frame_name(fid) in PROTO.data_ids
     if protect and known:
