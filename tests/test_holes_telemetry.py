@@ -32,8 +32,11 @@ def _expected(s_raw: int, s_frac: int) -> int:
     return max(-S_WIRE_MAX, min(S_WIRE_MAX, v))
 
 
-def _run(s_frac: int, rng: np.random.Generator, steps: int = 400) -> list[tuple[int, int]]:
-    """(s_raw, wire value) of every telemetry word the model sent over ``steps`` random sensor sets."""
+def _run(s_frac: int, rng: np.random.Generator, steps: int = 400, bias: int = 0) -> list[tuple[int, int]]:
+    """(s_raw, wire value) of every telemetry word the model sent over ``steps`` random sensor sets.
+
+    ``bias`` (LSB) is added to the tilt rate: s drifts with its sign, so saturation is met on that side.
+    """
     m = FirmwareModel(FX.config, s_frac=s_frac, clock_can=True)
     m.on_frame(proto_mod.HOST_COMMAND_ID, CODEC.encode_command(0, proto_mod.ModeRequest.ENABLE))
     assert m.mode == proto_mod.Mode.RUN
@@ -43,6 +46,7 @@ def _run(s_frac: int, rng: np.random.Generator, steps: int = 400) -> list[tuple[
         c = k % 15
         m.on_frame(proto_mod.SIM_CLOCK_ID, CODEC.encode_clock(c, k))
         pitch, rate, yaw = (int(v) for v in rng.integers(-scale, scale, 3))
+        rate += bias
         enc_l, enc_r = (int(v) for v in rng.integers(-(1 << 20), 1 << 20, 2))
         spd_l, spd_r = (int(v) for v in rng.integers(-scale, scale, 2))
         outs: list[tuple[int, bytes]] = []
@@ -71,5 +75,7 @@ def test_the_runs_above_meet_ties_of_both_signs_and_saturation(rng: np.random.Ge
     seen = _run(S_WIRE_FRAC + 1, rng)
     ties = [s for s, _ in seen if s & 1]
     assert any(s > 0 for s in ties) and any(s < 0 for s in ties)
-    wide = _run(S_WIRE_FRAC - 1, rng)
-    assert any(abs(w) == S_WIRE_MAX for _, w in wide), max(abs(s) for s, _ in wide)
+    for sign in (1, -1):
+        wide = _run(S_WIRE_FRAC - 1, rng, bias=sign * 4096)
+        assert any(w == sign * S_WIRE_MAX for _, w in wide), (sign, max(abs(s) for s, _ in wide))
+        assert all(w == _expected(s, S_WIRE_FRAC - 1) for s, w in wide)
