@@ -168,6 +168,8 @@ def test_the_telemetry_word_is_the_dbcs_s_signal() -> None:
         sig = PROTO.messages["FwTelemetry"].get_signal_by_name(name)
         assert sig.is_signed and sig.scale == 2.0**-fwconst.S_WIRE_FRAC
         assert fwconst.S_WIRE_MAX == (1 << (sig.length - 1)) - 1 == sig.maximum / sig.scale
+    host_clamp = proto_mod.INT24_MAX  # encode_telemetry's own saturation (the model's frames pass through it)
+    assert host_clamp == fwconst.S_WIRE_MAX
 
 
 def test_the_reserved_counter_values_are_the_dbcs() -> None:
