@@ -18,7 +18,7 @@ import pytest
 
 from twmr.errors import UsageError
 from twmr.hil.foxglove_layout import LAYOUT_PATH, layout_json
-from twmr.hil.liveview import LiveView
+from twmr.hil.liveview import SUBPROTOCOL, LiveView
 from twmr.hil.recording import (
     METADATA_RESULT,
     METADATA_RUN,
@@ -201,17 +201,13 @@ def test_a_full_live_queue_drops_records_instead_of_blocking() -> None:
         lv.close()
 
 
-#: The Foxglove WebSocket protocol's names: foxglove-sdk >= 0.x servers (and foxglove_bridge 3) speak it as
-#: "foxglove.sdk.v1", the same protocol as "foxglove.websocket.v1" renamed; a client offers both.
-SUBPROTOCOLS: list = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
-
-
 async def _watch(port: int, topics: set[str], want: int) -> tuple[dict[str, dict], dict[str, list[dict]]]:
-    """A Foxglove WebSocket client: read the advertisement, subscribe to ``topics``, collect ``want`` messages."""
+    """A Foxglove WebSocket client offering only ``foxglove.sdk.v1`` (as PlotJuggler's Foxglove Bridge client
+    does): read the advertisement, subscribe to ``topics``, collect ``want`` messages."""
     import websockets
 
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS) as ws:
-        assert ws.subprotocol in SUBPROTOCOLS
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL]) as ws:  # type: ignore[list-item]
+        assert ws.subprotocol == "foxglove.sdk.v1" == SUBPROTOCOL
         channels: dict[str, dict] = {}
         got: dict[str, list[dict]] = {t: [] for t in topics}
         by_sub: dict[int, str] = {}
@@ -253,6 +249,25 @@ def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> N
     assert channels[TOPIC_EVENTS]["schemaName"] == "foxglove.Log" and channels[TOPIC_STATE]["encoding"] == "json"
     assert {"t_s", "tilt_rad"} <= set(got[TOPIC_STATE][0]) and got[TOPIC_FRAMES][0]["direction"] in ("tx", "rx")
     assert lv.published >= 50
+
+
+def test_the_live_view_refuses_the_old_subprotocol_name_alone() -> None:
+    """The fact README "Watching a run live" documents: foxglove-sdk's handshake answers a client that offers
+    only ``foxglove.websocket.v1`` (old Foxglove Studio releases; Lichtblick before its PR #819) with HTTP 400. If an SDK
+    release starts accepting it, this fails and the README's compatibility note must change."""
+    import websockets
+
+    lv = LiveView(0, announce=False)
+
+    async def connect_old() -> None:
+        async with websockets.connect(f"ws://127.0.0.1:{lv.port}", subprotocols=["foxglove.websocket.v1"]):  # type: ignore[list-item]
+            pass
+
+    try:
+        with pytest.raises(websockets.exceptions.InvalidStatus, match="HTTP 400"):
+            asyncio.run(connect_old())
+    finally:
+        lv.close()
 
 
 def test_twmr_convert_and_replay_read_recordings(

@@ -13,7 +13,10 @@ discards the records without decoding them, and it publishes at most
 full-rate record is the MCAP file's job.
 
 The server binds to 127.0.0.1 unless told otherwise; ``url`` is the
-Foxglove app link for it. Inside the vcan guest the server runs inside the
+Foxglove app link for it. It speaks the WebSocket subprotocol ``SUBPROTOCOL``
+(``foxglove.sdk.v1``), the name the Foxglove app, Lichtblick and PlotJuggler's
+Foxglove Bridge client offer today; no foxglove-sdk release answers the old name
+``foxglove.websocket.v1`` (README, "Watching a run live", has the sources). Inside the vcan guest the server runs inside the
 guest (see the README, "Watching a run live").
 """
 
@@ -30,6 +33,9 @@ from typing import Any
 from twmr.errors import UsageError
 from twmr.hil.recording import Decoder, Recorder, Sink, _FrameRec, _StepRec, all_schemas
 from twmr.wire import protocol as proto_mod
+
+#: The WebSocket subprotocol foxglove-sdk's server accepts (its handshake refuses any other with HTTP 400).
+SUBPROTOCOL = "foxglove.sdk.v1"
 
 
 class LiveView(Sink):
