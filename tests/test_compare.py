@@ -271,3 +271,86 @@ def test_output_folder_that_is_a_file_is_one_line(tmp_path: Path, capsys: pytest
         rc = main(["compare", "--quick", "--no-cache", "--out", str(target)])
         err = capsys.readouterr().err
         assert rc == 2 and "is a file" in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------- recordings of the HIL runs ----
+def test_every_hil_run_is_recorded_and_the_notable_ones_are_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """run_hil_variant records each firmware-over-CAN run (a failed one too) and links the file; a run that
+    left no file links none. The rig is faked here (no vcan on this kernel): a run_hil that writes a real
+    MCAP recording through the recorder, as the loop does, then returns or raises."""
+    from types import SimpleNamespace
+
+    from test_recording import META, synthetic_run
+    from twmr.hil import loop as hil_loop
+    from twmr.hil.recording import Recorder, info
+    from twmr.sim.scenarios import scenario
+
+    cfg = cmp.make_config(quick=True)
+    scen = scenario("case3-matched")
+    calls: list[Path | None] = []
+
+    def fake_run_hil(name: str, *, record_path: Path | None = None, **_: Any) -> Any:
+        calls.append(record_path)
+        if record_path is not None and mode != "no-file":
+            rec = Recorder(record_path, META)
+            synthetic_run(rec, steps=20)
+            rec.close()
+        if mode == "fails":
+            raise RuntimeError("firmware exited with code 139")
+        t = np.arange(0, 1.0, 0.005)
+        x_ref = np.array([scen.setpoints.x_ref(float(tt)) for tt in t])
+        sim = SimResult(name, "table-5.1", "hil", t, np.zeros((len(t), 6)), np.zeros((len(t), 2)),
+                        np.zeros((len(t), 2)), x_ref)  # fmt: skip
+        first = [SimpleNamespace(step=7)] if mode == "mismatch" else []
+        return SimpleNamespace(sim=sim, mismatches=len(first), steps=len(t), mismatch_examples=first)
+
+    monkeypatch.setattr(hil_loop, "run_hil", fake_run_hil)
+    entries = {}
+    for mode in ("fails", "mismatch", "no-file"):
+        rp = cmp.recording_path(tmp_path / "recordings", f"{mode}")
+        if mode == "mismatch":  # a stale file of an earlier run must be replaced, not linked as it was
+            rp.parent.mkdir(parents=True, exist_ok=True)
+            rp.write_bytes(b"stale")
+        entries[mode], _ = cmp.run_hil_variant(cfg, scen, rp)
+        assert calls[-1] == rp
+    assert entries["fails"]["status"] == "failed" and "code 139" in entries["fails"]["reason"]
+    assert entries["fails"]["recording"] == str(tmp_path / "recordings" / "hil-fails.mcap")
+    assert info(Path(entries["mismatch"]["recording"])).counts  # the new recording, readable
+    assert "recording" not in entries["no-file"]
+    assert entries["mismatch"]["extra"]["first_mismatch_step"] == 7
+
+    # The document's list: every recorded run, notable first, each with its replay command.
+    ok = {**entries["mismatch"], "status": "ok", "extra": {"first_mismatch_step": None, "mismatches": 0}}
+    doc_scen = {n: {"variants": {"hil": e}} for n, e in
+                (("clean", ok), ("fails", entries["fails"]), ("mismatch", {**entries["mismatch"], "status": "ok"}),
+                 ("no-file", entries["no-file"]))}  # fmt: skip
+    rows = cmp.hil_recordings(doc_scen)
+    assert [(r["scenario"], r["notable"]) for r in rows] == [
+        ("fails", "failed"), ("mismatch", "first mismatch at step 7"), ("clean", None)]  # fmt: skip
+    assert rows[0]["replay"] == f"twmr replay {entries['fails']['recording']}"
+    assert cmp.notable_reason({"status": "skipped", "reason": "no vcan"}) is None
+    assert cmp.notable_reason({"status": "unstable"}) == "unstable"
+
+
+def test_the_report_links_the_recordings_and_names_the_notable_runs(built: dict[str, Any]) -> None:
+    from twmr.report import document
+
+    doc = json.loads(json.dumps(built["doc"]))
+    assert doc["recordings"] == []  # on this kernel the HIL variant is skipped: nothing recorded, nothing linked
+    rec = str(built["out"] / "recordings" / "hil-case3-matched.mcap")
+    doc["hil"] = {"available": True, "reason": None}
+    doc["scenarios"]["case3-matched"]["variants"]["hil"] = {
+        "status": "unstable",
+        "reason": "fell at 1.2 s",
+        "extra": {"mismatches": 3, "steps": 240},
+        "recording": rec,
+    }
+    doc["recordings"] = cmp.hil_recordings(doc["scenarios"])
+    d = document.Document("t")
+    document._hil_section(d, doc, {})
+    md, page = d.to_markdown(), d.to_html()
+    assert "[hil-case3-matched.mcap](recordings/hil-case3-matched.mcap)" in md
+    assert "**Notable runs**" in md and "case3-matched: unstable" in md and f"`twmr replay {rec}`" in md
+    assert '<a href="recordings/hil-case3-matched.mcap">hil-case3-matched.mcap</a>' in page

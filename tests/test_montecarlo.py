@@ -131,6 +131,7 @@ def test_run_index_prints_one_run_and_writes_its_sample(tmp_path: Path, capsys: 
     assert doc["rerun"].endswith("--run-index 3") and "--duration 0.5" in doc["rerun"]
     assert doc["hil"].startswith("twmr hil case3-matched --sample ")
     assert Path(doc["sample_file"]).exists()
+    assert doc["hil"].endswith(f"--record {tmp_path / 'run-3.mcap'}") and doc["recording"] is None
     again = simulate_runs(McSpec("case3-matched", load_design(), load_uncertainty(), duration_s=0.5), [3])
     assert doc["run"]["iae_sum"] == float(again["iae_sum"][0])
 
@@ -153,3 +154,27 @@ def test_bad_input_is_one_line_before_any_cluster(
     assert main(["montecarlo", *args]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_worst_runs_carry_the_recording_command_and_link_the_recording_once_made(tmp_path: Path) -> None:
+    """summary.json: each worst run's HIL command records to worst/run-K.mcap; the link appears when the file
+    exists (after that HIL replay), and the summary rewritten then (e.g. by --resume) names it."""
+    from twmr.report.mcjob import JobResult, write_outputs
+
+    spec = McSpec("case3-matched", load_design(), load_uncertainty(), duration_s=0.3)
+    table = simulate_runs(spec, list(range(6)))
+    res = JobResult(table, summarise(table), {"runs": 6})
+    argv = {"scenario": "case3-matched", "seed": 0, "controller": "twin", "duration": 0.3}
+    doc = write_outputs(res, spec, tmp_path, argv, plots=False)
+    worst = doc["summary"]["worst"]
+    assert worst and doc["recordings"] == []
+    for w in worst:
+        mcap = tmp_path / "worst" / f"run-{w['run']}.mcap"
+        assert w["hil"].endswith(f"--record {mcap}") and w["recording"] is None
+    first = tmp_path / "worst" / f"run-{worst[0]['run']}.mcap"
+    first.write_bytes(b"a recording")  # what `twmr hil --sample ... --record` leaves
+    doc = write_outputs(res, spec, tmp_path, argv, plots=False)
+    assert doc["summary"]["worst"][0]["recording"] == str(first)
+    assert [w["recording"] for w in doc["summary"]["worst"][1:]] == [None] * (len(worst) - 1)
+    assert doc["recordings"] == [{"run": worst[0]["run"], "recording": str(first)}]
+    assert json.loads((tmp_path / "summary.json").read_text())["recordings"] == doc["recordings"]

@@ -252,9 +252,9 @@ def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> N
 
 
 def test_the_live_view_refuses_the_old_subprotocol_name_alone() -> None:
-    """The fact README "Watching a run live" documents: foxglove-sdk's handshake answers a client that offers
-    only ``foxglove.websocket.v1`` (old Foxglove Studio releases; Lichtblick before its PR #819) with HTTP 400. If an SDK
-    release starts accepting it, this fails and the README's compatibility note must change."""
+    """The fact README "Which subprotocol" documents: foxglove-sdk's handshake answers a client that offers
+    only ``foxglove.websocket.v1`` (old Foxglove Studio releases; Lichtblick before its PR #819) with HTTP 400.
+    If an SDK release starts accepting it, this fails and the README's compatibility note must change."""
     import websockets
 
     lv = LiveView(0, announce=False)

@@ -44,7 +44,9 @@ sweeps (each point is one cached run; a run that falls over is a result, 'unstab
              discrete: is eq. 4.45 (eta >= |GBD||xi| + rho) the real boundary?
 
 output (in --out, default out/compare): report.md, report.html (open in a browser),
-compare.json (every number), figures/*.png. Results are cached in build/compare-cache
+compare.json (every number), figures/*.png, and recordings/hil-SCENARIO.mcap: every
+firmware-over-CAN run recorded for Foxglove / PlotJuggler, linked from the report; the
+notable ones (failed, fell, not settled, a first mismatch) are named first. Results are cached in build/compare-cache
 keyed by the design, the scenario and the code, so an interrupted run resumes.
 
 examples:
@@ -179,8 +181,8 @@ def run(args: argparse.Namespace) -> int:
     argv = ["twmr", "compare", *sys.argv[2:]] if sys.argv[1:2] == ["compare"] else None
     if cfg.hil and guest.needs_vm(args.vm, "socketcan", cfg.hil_channel):
         return _in_guest(args, cfg, jobs, cache_dir, out_dir, argv)
-    res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv)
-    _remove_stale_report(out_dir)
+    _remove_stale_report(out_dir)  # before the runs: a recording left from an earlier run must not be linked
+    res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv, recordings_dir=out_dir / RECORDINGS)
     files = write_report(res, out_dir)
     if args.result_file is not None:  # inside the guest: the host prints the summary
         args.result_file.write_text(json.dumps(finite(res.doc)))
@@ -188,14 +190,18 @@ def run(args: argparse.Namespace) -> int:
     return _summary(args, finite(res.doc), files)
 
 
+#: The folder of the report (``--out``) that holds the firmware-over-CAN runs' recordings.
+RECORDINGS = "recordings"
+
+
 def _remove_stale_report(out_dir: Path) -> None:
-    """The figures and report files of an earlier run in ``out_dir`` (so none survives this one)."""
+    """The figures, recordings and report files of an earlier run in ``out_dir`` (so none survives this one)."""
     for name in ("report.md", "report.html", "compare.json"):
         (out_dir / name).unlink(missing_ok=True)
-    figures = out_dir / "figures"
-    if figures.is_dir():
-        for f in figures.glob("*.png"):
-            f.unlink()
+    for sub, pattern in (("figures", "*.png"), (RECORDINGS, "hil-*.mcap")):
+        if (out_dir / sub).is_dir():
+            for f in (out_dir / sub).glob(pattern):
+                f.unlink()
 
 
 def _in_guest(args: argparse.Namespace, cfg: CompareConfig, jobs: int, cache_dir: Path | None, out_dir: Path,
@@ -239,6 +245,13 @@ def _summary(args: argparse.Namespace, doc: dict, files: dict[str, str]) -> int:
         f"runs: {r['total']} ({r['computed']} computed, {r['cached']} cached) on {r['workers']} worker(s), "
         f"{r['wall_s']:.1f} s"
     )
+    for r in doc.get("recordings") or []:
+        if r["notable"]:
+            print(f"notable: {r['scenario']} over CAN: {r['notable']}; recording {r['recording']}")
+    recs = [r["recording"] for r in doc.get("recordings") or []]
+    if recs:
+        print(f"recordings: {len(recs)} firmware-over-CAN run(s) in {Path(recs[0]).parent} (open in Foxglove; "
+              f"'twmr replay FILE' re-checks one)")  # fmt: skip
     print(f"report: {files['html']} (and {files['markdown']}); numbers: {files['json']}")
     print_written([files["html"], files["markdown"], files["json"], files["figures"]])
     return 0

@@ -32,8 +32,10 @@ each run reports: balanced (never |tilt| > pi/2), settled (tilt, position, yaw i
 2 % band at the end), IAE per state, peak torque, saturation count, time of the fall.
 A run succeeds when it is balanced and settled. The summary gives the success probability
 with Wilson and Clopper-Pearson 95 % intervals, metric quantiles and the worst runs, each with
-the command that re-runs it alone and a 'twmr hil --sample' command that replays it through
-the firmware.
+the command that re-runs it alone and a 'twmr hil --sample ... --record worst/run-K.mcap'
+command that replays it through the firmware and records it (MCAP, for Foxglove / PlotJuggler);
+once that recording exists, summary.json links it ('recording'; '--resume' on the finished job
+rewrites the summary without recomputing).
 
 engine: Dask. By default an embedded LocalCluster of --workers processes; --scheduler
 tcp://HOST:PORT runs the same job on an existing cluster ('dask scheduler' and
@@ -41,8 +43,8 @@ tcp://HOST:PORT runs the same job on an existing cluster ('dask scheduler' and
 per task; each finished batch is stored in --out at once, a killed worker's tasks are re-run,
 and --resume skips the batches already stored (same job only).
 
-output (in --out, default out/montecarlo/SCENARIO): results.csv, summary.json, worst/run-K.toml,
-figures/histograms.png, figures/parameters_vs_failure.png.
+output (in --out, default out/montecarlo/SCENARIO): results.csv, summary.json, worst/run-K.toml
+(and worst/run-K.mcap from its HIL replay), figures/histograms.png, figures/parameters_vs_failure.png.
 
 uncertainty file: default {DEFAULT_UNCERTAINTY_PATH.name} (design/uncertainty.toml documents the format).
 
@@ -51,6 +53,7 @@ examples:
   twmr montecarlo case3-matched -n 100000 --scheduler tcp://10.0.0.5:8786 --batch 2000
   twmr montecarlo case3-matched -n 1000 --run-index 17        # re-run one sample alone
   twmr hil case3-matched --sample out/montecarlo/case3-matched/worst/run-17.toml
+      --record out/montecarlo/case3-matched/worst/run-17.mcap  # (one line) through the firmware, recorded
 exit codes: 0 done (failing runs are results), 2 bad input, 4 cluster unreachable
 """
 
@@ -157,19 +160,22 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         sp = out / f"run-{k}.toml"
         sp.write_text(sample_toml(spec, row))
-        from twmr.report.mcjob import hil_command
+        from twmr.report.mcjob import hil_command, recording_link
 
         doc: dict[str, Any] = {
             "run": row,
             "rerun": rerun_command(argv, k),
             "hil": hil_command(argv, sp),
             "sample_file": str(sp),
+            "recording": recording_link(sp),
         }
         if args.json:
             print(json.dumps(doc, indent=1))
         else:
             print(_row_text(row))
             print(f"sample: {sp}\nfirmware: {doc['hil']}")
+            if doc["recording"]:
+                print(f"recording: {doc['recording']}")
         return 0
 
     from twmr.report.mcjob import run_job, write_outputs
@@ -210,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
     for w in worst:
         what = f"fell at {w['t_fail_s']:.3f} s" if not w["balanced"] else "not settled" if not w["settled"] else "ok"
         print(f"  run {w['run']}: {what}, IAE {w['iae_sum']:.4g}\n    {w['rerun']}\n    {w['hil']}")
+        if w["recording"]:
+            print(f"    recording: {w['recording']}")
     print(f"results: {out / 'results.csv'}, {out / 'summary.json'}")
     return 0
 

@@ -16,8 +16,9 @@ The server binds to 127.0.0.1 unless told otherwise; ``url`` is the
 Foxglove app link for it. It speaks the WebSocket subprotocol ``SUBPROTOCOL``
 (``foxglove.sdk.v1``), the name the Foxglove app, Lichtblick and PlotJuggler's
 Foxglove Bridge client offer today; no foxglove-sdk release answers the old name
-``foxglove.websocket.v1`` (README, "Watching a run live", has the sources). Inside the vcan guest the server runs inside the
-guest (see the README, "Watching a run live").
+``foxglove.websocket.v1`` (README, "Which subprotocol", has the sources).
+Inside the vcan guest the server runs inside the guest (see the README,
+"Watching a run live").
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ from __future__ import annotations
 import importlib
 import math
 import os
+import shlex
 import socket
 import time
 from collections.abc import Sequence
@@ -348,12 +349,44 @@ def hil_availability(channel: str = "vcan0") -> tuple[bool, str]:
     return True, ""
 
 
-def run_hil_variant(cfg: CompareConfig, scen: Scenario) -> tuple[dict[str, Any], SimResult | None]:
+def recording_path(recordings_dir: Path, scenario_name: str) -> Path:
+    """Where the firmware-over-CAN run of ``scenario_name`` is recorded (one MCAP file per scenario)."""
+    return recordings_dir / f"hil-{scenario_name}.mcap"
+
+
+def notable_reason(entry: dict[str, Any]) -> str | None:
+    """Why a HIL run deserves a look in its recording: failed, unstable, not settled, or a first mismatch.
+
+    None for a clean run (settled, every torque frame equal to the twin's) and for a skipped one.
+    """
+    status = entry.get("status")
+    if status in (None, "skipped"):
+        return None
+    if status != "ok":
+        return str(status)
+    first = (entry.get("extra") or {}).get("first_mismatch_step")
+    return None if first is None else f"first mismatch at step {first}"
+
+
+def run_hil_variant(
+    cfg: CompareConfig, scen: Scenario, record_path: Path | None = None
+) -> tuple[dict[str, Any], SimResult | None]:
     """One firmware-over-CAN run of ``scen`` (``run_hil``): (JSON entry, trajectory or None). Never raises.
 
     The firmware is generated from the design file (``--design``); a comparison whose design differs from
     it (``--plant`` or ``--ts`` overrides) would compare two different controllers, so it is skipped.
+    With ``record_path`` the run is recorded there (MCAP, ``twmr.hil.recording``), a run that fails or
+    falls too (its recording ends with the error), and the entry names the file in ``recording``.
     """
+    entry, r = _run_hil_variant(cfg, scen, record_path)
+    if record_path is not None and record_path.is_file():
+        entry["recording"] = str(record_path)
+    return entry, r
+
+
+def _run_hil_variant(
+    cfg: CompareConfig, scen: Scenario, record_path: Path | None
+) -> tuple[dict[str, Any], SimResult | None]:
     if cfg.design.sha256() != cfg.design_file.sha256():
         return {
             "status": "skipped",
@@ -365,8 +398,15 @@ def run_hil_variant(cfg: CompareConfig, scen: Scenario) -> tuple[dict[str, Any],
 
     t0 = time.perf_counter()
     try:
+        if record_path is not None:
+            record_path.parent.mkdir(parents=True, exist_ok=True)
+            record_path.unlink(missing_ok=True)  # an earlier run's file must not pass for this one's
         res = hil.run_hil(
-            scen.name, plant_preset=cfg.design.plant, design_path=cfg.design_path, channel=cfg.hil_channel
+            scen.name,
+            plant_preset=cfg.design.plant,
+            design_path=cfg.design_path,
+            channel=cfg.hil_channel,
+            record_path=record_path,
         )
     except SimulationDiverged as exc:
         return {"status": "unstable", "reason": str(exc)}, None
@@ -389,6 +429,7 @@ def run_hil_variant(cfg: CompareConfig, scen: Scenario) -> tuple[dict[str, Any],
         "metrics": m.to_dict(),
         "extra": {
             "mismatches": int(res.mismatches),
+            "first_mismatch_step": res.mismatch_examples[0].step if res.mismatch_examples else None,
             "steps": int(res.steps),
             "wall_s": time.perf_counter() - t0,
         },
@@ -531,8 +572,13 @@ def run_compare(
     cache_dir: Path | None = None,
     progress: bool | None = None,
     argv: Sequence[str] | None = None,
+    recordings_dir: Path | None = None,
 ) -> CompareResult:
-    """Run every job of ``cfg`` (cached, on ``workers`` processes) and assemble the JSON document."""
+    """Run every job of ``cfg`` (cached, on ``workers`` processes) and assemble the JSON document.
+
+    ``recordings_dir``: record every firmware-over-CAN run there (``recording_path``); the document's
+    ``recordings`` lists them, the notable ones (``notable_reason``) first.
+    """
     t_start = time.perf_counter()
     plan = plan_jobs(cfg)
     c_designs = [for_scenario(cfg.design, scenario(n)) for n in cfg.scenarios]
@@ -561,7 +607,8 @@ def run_compare(
         for v in VARIANT_ORDER:
             if v == "hil":
                 if hil_ok:
-                    hil_entry, hil_r = run_hil_variant(cfg, scen)
+                    rp = None if recordings_dir is None else recording_path(recordings_dir, name)
+                    hil_entry, hil_r = run_hil_variant(cfg, scen, rp)
                     entry["variants"]["hil"] = hil_entry
                     if hil_r is not None:
                         traces["hil"] = hil_r
@@ -613,6 +660,7 @@ def run_compare(
         "columns": [{"heading": h, "field": f} for h, f in COLUMNS],
         "scenarios": scenarios_doc,
         "hil": {"available": hil_ok, "reason": hil_reason or None},
+        "recordings": hil_recordings(scenarios_doc),
         "thesis": thesis,
         "sweeps": sweeps,
         "robustness": robustness,
@@ -622,6 +670,27 @@ def run_compare(
     doc["runs"]["wall_s"] = time.perf_counter() - t_start
     res.doc = doc
     return res
+
+
+def hil_recordings(scenarios_doc: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every recorded HIL run: scenario, status, file, why it is notable (None: clean), the replay command.
+
+    Notable runs come first, in scenario order; then the clean ones.
+    """
+    rows = []
+    for name, e in scenarios_doc.items():
+        h = e["variants"].get("hil") or {}
+        if "recording" not in h:
+            continue
+        rows.append({
+            "scenario": name,
+            "status": h.get("status"),
+            "notable": notable_reason(h),
+            "mismatches": (h.get("extra") or {}).get("mismatches"),
+            "recording": h["recording"],
+            "replay": shlex.join(["twmr", "replay", h["recording"]]),
+        })  # fmt: skip
+    return sorted(rows, key=lambda r: r["notable"] is None)
 
 
 def _pairwise(traces: dict[str, SimResult]) -> dict[str, Any]:
@@ -865,19 +934,19 @@ def analyse(doc: dict[str, Any]) -> dict[str, Any]:
     for name, e in scen.items():
         h = e["variants"].get("hil", {})
         if h.get("status") not in (None, "skipped") and "extra" in h:
-            hil_mis.append((name, h["extra"].get("mismatches"), h["extra"].get("steps")))
+            hil_mis.append((name, h["extra"].get("mismatches"), h["extra"].get("steps"), h.get("recording")))
         c = e["variants"]["twin"].get("extra", {}).get("c_core")
         if c and "mismatches" in c:
             c_mis.append((name, c["mismatches"], c["steps"]))
     out["firmware_vs_twin"] = {
-        "hil": [{"scenario": n, "mismatches": m, "steps": s} for n, m, s in hil_mis],
+        "hil": [{"scenario": n, "mismatches": m, "steps": s, "recording": rec} for n, m, s, rec in hil_mis],
         "c_core_replay": [{"scenario": n, "mismatches": m, "steps": s} for n, m, s in c_mis],
         "hil_reason": doc["hil"]["reason"],
     }
     parts = []
     if hil_mis:
-        tot_m = sum(int(m or 0) for _, m, _ in hil_mis)
-        tot_s = sum(int(s or 0) for _, _, s in hil_mis)
+        tot_m = sum(int(m or 0) for _, m, _, _ in hil_mis)
+        tot_s = sum(int(s or 0) for _, _, s, _ in hil_mis)
         parts.append(f"over CAN the firmware's torque frames differed from the twin's in {tot_m} of {tot_s} steps")
     else:
         parts.append(f"the firmware-over-CAN run was skipped ({doc['hil']['reason']})")

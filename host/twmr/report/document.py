@@ -1047,6 +1047,7 @@ def _hil_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> N
                 fmt_g(hc.get("max_abs_torque_diff_nm")),
                 fmt_g(max(hc["max_abs_state_diff"]) if hc.get("max_abs_state_diff") else None),
                 fmt_g(ex.get("wall_s")),
+                _recording_link(hv.get("recording")),
             ]
         )
     if hil_rows:
@@ -1059,11 +1060,20 @@ def _hil_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> N
                 "max abs Δu vs twin (N*m)",
                 "max abs Δx vs twin",
                 "wall s",
+                "recording",
             ],
             hil_rows,
             caption="the C firmware over SocketCAN in lockstep (twmr.hil.loop) against the twin's closed loop of the "
-            "same scenario (in the figures the firmware's line covers the twin's)",
+            "same scenario (in the figures the firmware's line covers the twin's); each run's MCAP recording opens "
+            "in Foxglove or PlotJuggler (README, 'Watching a run')",
         )
+    notable = [r for r in doc.get("recordings") or [] if r["notable"]]
+    if notable:
+        d.p("**Notable runs** (failed, fell, not settled, or a torque frame that differs from the twin's): "
+            + "; ".join(f"{r['scenario']}: {r['notable']}, {_recording_link(r['recording'])} (`{r['replay']}`)"
+                        for r in notable) + ".")  # fmt: skip
+    elif doc.get("recordings"):
+        d.p("No notable run: every recorded firmware-over-CAN run settled with every torque frame equal to the twin's.")
     fw = an["firmware_vs_twin"]
     if fw["c_core_replay"]:
         d.table(
@@ -1072,6 +1082,14 @@ def _hil_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> N
             caption="the compiled C core (firmware/core/oismc.c + generated constants, twmr.target.verify's harness) "
             "replayed on each twin run's inputs and states",
         )
+
+
+def _recording_link(path: str | None) -> str:
+    """A report link to a recording (report-relative: recordings/ sits beside report.html), '–' without one."""
+    if not path:
+        return "–"
+    name = Path(path).name
+    return f"[{name}](recordings/{name})"
 
 
 def _scenarios_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:

@@ -11,7 +11,8 @@ results do not depend on the batch size, the worker count or a re-run (see
 Outputs (``write_outputs``): ``results.csv`` (one row per run: the sampled
 values and the metrics), ``summary.json`` (success probability and
 intervals, quantiles, the worst runs each with the command that re-runs it
-alone and the ``twmr hil`` command that replays it through the firmware),
+alone, the ``twmr hil`` command that replays it through the firmware and
+records it to ``worst/run-K.mcap``, and that recording once it exists),
 ``worst/run-K.toml`` (the sample as a plant/disturbance/sensor override that
 ``twmr hil --sample`` reads) and ``figures/`` (metric histograms, each
 sampled quantity against success).
@@ -214,14 +215,26 @@ def rerun_command(argv: dict[str, Any], run: int) -> str:
     return shlex.join(parts)
 
 
+def recording_of(sample_path: Path) -> Path:
+    """Where the HIL replay of a sample records its run: ``run-K.mcap`` beside ``run-K.toml``."""
+    return sample_path.with_suffix(".mcap")
+
+
 def hil_command(argv: dict[str, Any], sample_path: Path) -> str:
-    """The ``twmr hil`` command that replays a sample through the firmware."""
+    """The ``twmr hil`` command that replays a sample through the firmware and records it (``recording_of``)."""
     parts = ["twmr", "hil", argv["scenario"], "--sample", str(sample_path)]
     if argv.get("design"):
         parts += ["--design", str(argv["design"])]
     if argv.get("duration") is not None:
         parts += ["--duration", f"{argv['duration']:g}"]
+    parts += ["--record", str(recording_of(sample_path))]
     return shlex.join(parts)
+
+
+def recording_link(sample_path: Path) -> str | None:
+    """The recording of a sample's HIL replay when one has been made (the file exists), else None."""
+    rec = recording_of(sample_path)
+    return str(rec) if rec.is_file() else None
 
 
 def sample_toml(spec: McSpec, row: dict[str, Any]) -> str:
@@ -377,12 +390,14 @@ def write_outputs(
         row = row_of(res.table, k)
         sp = worst_dir / f"run-{k}.toml"
         sp.write_text(sample_toml(spec, row))
-        worst.append({**row, "rerun": rerun_command(argv, k), "hil": hil_command(argv, sp), "sample_file": str(sp)})
+        worst.append({**row, "rerun": rerun_command(argv, k), "hil": hil_command(argv, sp), "sample_file": str(sp),
+                      "recording": recording_link(sp)})  # fmt: skip
     doc: dict[str, Any] = {
         "job": spec.identity(),
         "stats": res.stats,
         "summary": {**res.summary, "worst": worst},
         "files": {"csv": str(out / "results.csv")},
+        "recordings": [{"run": w["run"], "recording": w["recording"]} for w in worst if w["recording"]],
     }
     if plots:
         title = f"{spec.scenario}, {spec.controller}, {res.stats['runs']} runs"
