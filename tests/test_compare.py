@@ -309,7 +309,7 @@ def test_every_hil_run_is_recorded_and_the_notable_ones_are_named(
     monkeypatch.setattr(hil_loop, "run_hil", fake_run_hil)
     entries = {}
     for mode in ("fails", "mismatch", "no-file"):
-        rp = cmp.recording_path(tmp_path / "recordings", f"{mode}")
+        rp = tmp_path / cmp.recording_link(mode)
         if mode == "mismatch":  # a stale file of an earlier run must be replaced, not linked as it was
             rp.parent.mkdir(parents=True, exist_ok=True)
             rp.write_bytes(b"stale")
@@ -339,7 +339,8 @@ def test_the_report_links_the_recordings_and_names_the_notable_runs(built: dict[
 
     doc = json.loads(json.dumps(built["doc"]))
     assert doc["recordings"] == []  # on this kernel the HIL variant is skipped: nothing recorded, nothing linked
-    rec = str(built["out"] / "recordings" / "hil-case3-matched.mcap")
+    rec = cmp.recording_link("case3-matched")
+    assert rec == "recordings/hil-case3-matched.mcap"  # relative to the report folder: survives the guest's copy
     doc["hil"] = {"available": True, "reason": None}
     doc["scenarios"]["case3-matched"]["variants"]["hil"] = {
         "status": "unstable",
@@ -352,5 +353,40 @@ def test_the_report_links_the_recordings_and_names_the_notable_runs(built: dict[
     document._hil_section(d, doc, {})
     md, page = d.to_markdown(), d.to_html()
     assert "[hil-case3-matched.mcap](recordings/hil-case3-matched.mcap)" in md
-    assert "**Notable runs**" in md and "case3-matched: unstable" in md and f"`twmr replay {rec}`" in md
+    assert "**Notable runs**" in md and "case3-matched: unstable" in md and f"`twmr replay {rec}` in this folder" in md
     assert '<a href="recordings/hil-case3-matched.mcap">hil-case3-matched.mcap</a>' in page
+
+
+def test_twmr_compare_links_the_recording_of_a_failed_hil_run(
+    built: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The command end to end (the sweep from the cache; the rig faked: a run_hil that records, then the
+    firmware dies): compare.json names the recording relative to the report folder, the file is there, and
+    the summary says which run is notable."""
+    from test_recording import META, synthetic_run
+    from twmr.hil import loop as hil_loop
+    from twmr.hil.recording import Recorder, info
+
+    def dying_run_hil(name: str, *, record_path: Path | None = None, **_: Any) -> Any:
+        assert record_path is not None
+        rec = Recorder(record_path, META)
+        synthetic_run(rec, steps=20)
+        rec.close()
+        raise RuntimeError("firmware exited with code 139")
+
+    monkeypatch.setattr(cmp, "hil_availability", lambda channel="vcan0": (True, ""))
+    monkeypatch.setattr(hil_loop, "run_hil", dying_run_hil)
+    out = tmp_path / "report"
+    (out / "recordings").mkdir(parents=True)
+    (out / "recordings" / "hil-case2-matched.mcap").write_bytes(b"an earlier report's")
+    assert main(["compare", *SMALL, "--out", str(out), "--cache", str(built["cache"])]) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads((out / "compare.json").read_text())
+    rel = "recordings/hil-case3-matched.mcap"
+    assert doc["scenarios"]["case3-matched"]["variants"]["hil"]["recording"] == rel
+    assert [(r["scenario"], r["notable"], r["recording"]) for r in doc["recordings"]] == [
+        ("case3-matched", "failed", rel)]  # fmt: skip
+    assert info(out / rel).counts
+    assert not (out / "recordings" / "hil-case2-matched.mcap").exists()  # stale recordings go with the report
+    assert f"notable: case3-matched over CAN: failed; recording {out / rel}" in printed
+    assert f"({rel})" in (out / "report.md").read_text()

@@ -18,6 +18,7 @@ from twmr.report.compare import (
     DEFAULT_S_FRAC_GRID,
     DEFAULT_TS_GRID_MS,
     DEFAULT_WORD_GRID,
+    RECORDINGS,
     VARIANTS,
     CompareConfig,
     cpu_count,
@@ -182,16 +183,12 @@ def run(args: argparse.Namespace) -> int:
     if cfg.hil and guest.needs_vm(args.vm, "socketcan", cfg.hil_channel):
         return _in_guest(args, cfg, jobs, cache_dir, out_dir, argv)
     _remove_stale_report(out_dir)  # before the runs: a recording left from an earlier run must not be linked
-    res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv, recordings_dir=out_dir / RECORDINGS)
+    res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv, report_dir=out_dir)
     files = write_report(res, out_dir)
     if args.result_file is not None:  # inside the guest: the host prints the summary
         args.result_file.write_text(json.dumps(finite(res.doc)))
         return 0
     return _summary(args, finite(res.doc), files)
-
-
-#: The folder of the report (``--out``) that holds the firmware-over-CAN runs' recordings.
-RECORDINGS = "recordings"
 
 
 def _remove_stale_report(out_dir: Path) -> None:
@@ -245,12 +242,13 @@ def _summary(args: argparse.Namespace, doc: dict, files: dict[str, str]) -> int:
         f"runs: {r['total']} ({r['computed']} computed, {r['cached']} cached) on {r['workers']} worker(s), "
         f"{r['wall_s']:.1f} s"
     )
+    out_dir = Path(args.out)  # the document names recordings relative to it
     for r in doc.get("recordings") or []:
         if r["notable"]:
-            print(f"notable: {r['scenario']} over CAN: {r['notable']}; recording {r['recording']}")
-    recs = [r["recording"] for r in doc.get("recordings") or []]
+            print(f"notable: {r['scenario']} over CAN: {r['notable']}; recording {out_dir / r['recording']}")
+    recs = doc.get("recordings") or []
     if recs:
-        print(f"recordings: {len(recs)} firmware-over-CAN run(s) in {Path(recs[0]).parent} (open in Foxglove; "
+        print(f"recordings: {len(recs)} firmware-over-CAN run(s) in {out_dir / RECORDINGS} (open in Foxglove; "
               f"'twmr replay FILE' re-checks one)")  # fmt: skip
     print(f"report: {files['html']} (and {files['markdown']}); numbers: {files['json']}")
     print_written([files["html"], files["markdown"], files["json"], files["figures"]])

@@ -349,9 +349,17 @@ def hil_availability(channel: str = "vcan0") -> tuple[bool, str]:
     return True, ""
 
 
-def recording_path(recordings_dir: Path, scenario_name: str) -> Path:
-    """Where the firmware-over-CAN run of ``scenario_name`` is recorded (one MCAP file per scenario)."""
-    return recordings_dir / f"hil-{scenario_name}.mcap"
+#: The folder of a report that holds the firmware-over-CAN runs' recordings.
+RECORDINGS = "recordings"
+
+
+def recording_link(scenario_name: str) -> str:
+    """The recording of the firmware-over-CAN run of ``scenario_name``, relative to the report folder.
+
+    The document names recordings this way (not by absolute path): the report folder is written inside the
+    vcan guest and copied back, and may be moved or published as a whole, and its links keep working.
+    """
+    return f"{RECORDINGS}/hil-{scenario_name}.mcap"
 
 
 def notable_reason(entry: dict[str, Any]) -> str | None:
@@ -572,12 +580,12 @@ def run_compare(
     cache_dir: Path | None = None,
     progress: bool | None = None,
     argv: Sequence[str] | None = None,
-    recordings_dir: Path | None = None,
+    report_dir: Path | None = None,
 ) -> CompareResult:
     """Run every job of ``cfg`` (cached, on ``workers`` processes) and assemble the JSON document.
 
-    ``recordings_dir``: record every firmware-over-CAN run there (``recording_path``); the document's
-    ``recordings`` lists them, the notable ones (``notable_reason``) first.
+    ``report_dir``: record every firmware-over-CAN run into ``report_dir`` (``recording_link``, which the
+    document names); the document's ``recordings`` lists them, the notable ones (``notable_reason``) first.
     """
     t_start = time.perf_counter()
     plan = plan_jobs(cfg)
@@ -607,8 +615,10 @@ def run_compare(
         for v in VARIANT_ORDER:
             if v == "hil":
                 if hil_ok:
-                    rp = None if recordings_dir is None else recording_path(recordings_dir, name)
+                    rp = None if report_dir is None else report_dir / recording_link(name)
                     hil_entry, hil_r = run_hil_variant(cfg, scen, rp)
+                    if "recording" in hil_entry:
+                        hil_entry["recording"] = recording_link(name)
                     entry["variants"]["hil"] = hil_entry
                     if hil_r is not None:
                         traces["hil"] = hil_r
@@ -673,7 +683,8 @@ def run_compare(
 
 
 def hil_recordings(scenarios_doc: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every recorded HIL run: scenario, status, file, why it is notable (None: clean), the replay command.
+    """Every recorded HIL run: scenario, status, file, why it is notable (None: clean), the replay command
+    (paths as the entries name them: relative to the report folder in a report's document).
 
     Notable runs come first, in scenario order; then the clean ones.
     """

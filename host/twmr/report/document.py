@@ -1070,8 +1070,8 @@ def _hil_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> N
     notable = [r for r in doc.get("recordings") or [] if r["notable"]]
     if notable:
         d.p("**Notable runs** (failed, fell, not settled, or a torque frame that differs from the twin's): "
-            + "; ".join(f"{r['scenario']}: {r['notable']}, {_recording_link(r['recording'])} (`{r['replay']}`)"
-                        for r in notable) + ".")  # fmt: skip
+            + "; ".join(f"{r['scenario']}: {r['notable']}, {_recording_link(r['recording'])} (`{r['replay']}` "
+                        "in this folder)" for r in notable) + ".")  # fmt: skip
     elif doc.get("recordings"):
         d.p("No notable run: every recorded firmware-over-CAN run settled with every torque frame equal to the twin's.")
     fw = an["firmware_vs_twin"]
@@ -1085,11 +1085,10 @@ def _hil_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> N
 
 
 def _recording_link(path: str | None) -> str:
-    """A report link to a recording (report-relative: recordings/ sits beside report.html), '–' without one."""
+    """A report link to a recording (the document names it relative to the report folder), '–' without one."""
     if not path:
         return "–"
-    name = Path(path).name
-    return f"[{name}](recordings/{name})"
+    return f"[{Path(path).name}]({path})"
 
 
 def _scenarios_section(d: Document, doc: dict[str, Any], figures: dict[str, str]) -> None:
