@@ -297,6 +297,8 @@ def test_every_hil_run_is_recorded_and_the_notable_ones_are_named(
             rec = Recorder(record_path, META)
             synthetic_run(rec, steps=20)
             rec.close()
+        elif record_path is not None:  # what a run that could not open its bus leaves: metadata, no step
+            Recorder(record_path, META).close()
         if mode == "fails":
             raise RuntimeError("firmware exited with code 139")
         t = np.arange(0, 1.0, 0.005)
@@ -318,7 +320,8 @@ def test_every_hil_run_is_recorded_and_the_notable_ones_are_named(
     assert entries["fails"]["status"] == "failed" and "code 139" in entries["fails"]["reason"]
     assert entries["fails"]["recording"] == str(tmp_path / "recordings" / "hil-fails.mcap")
     assert info(Path(entries["mismatch"]["recording"])).counts  # the new recording, readable
-    assert "recording" not in entries["no-file"]
+    assert cmp.recording_link("no-file") and (tmp_path / cmp.recording_link("no-file")).is_file()
+    assert "recording" not in entries["no-file"]  # an empty recording is not linked
     assert entries["mismatch"]["extra"]["first_mismatch_step"] == 7
 
     # The document's list: every recorded run, notable first, each with its replay command.

@@ -171,8 +171,18 @@ def test_worst_runs_carry_the_recording_command_and_link_the_recording_once_made
     for w in worst:
         mcap = tmp_path / "worst" / f"run-{w['run']}.mcap"
         assert w["hil"].endswith(f"--record {mcap}") and w["recording"] is None
+    from test_recording import META, synthetic_run
+    from twmr.hil.recording import Recorder
+
     first = tmp_path / "worst" / f"run-{worst[0]['run']}.mcap"
-    first.write_bytes(b"a recording")  # what `twmr hil --sample ... --record` leaves
+    rec = Recorder(first, META)
+    synthetic_run(rec, steps=20)  # what `twmr hil --sample ... --record` leaves (the loop's hooks, 20 steps)
+    rec.close()
+    # A HIL replay that could not open its bus leaves an MCAP file with metadata and no step: not linked.
+    second = tmp_path / "worst" / f"run-{worst[1]['run']}.mcap"
+    Recorder(second, META).close()
+    assert second.is_file()
+    (tmp_path / "worst" / f"run-{worst[2]['run']}.mcap").write_bytes(b"not MCAP")
     doc = write_outputs(res, spec, tmp_path, argv, plots=False)
     assert doc["summary"]["worst"][0]["recording"] == str(first)
     assert [w["recording"] for w in doc["summary"]["worst"][1:]] == [None] * (len(worst) - 1)

@@ -40,6 +40,7 @@ import numpy as np
 from twmr import __version__
 from twmr.control.designfile import REPO_ROOT, DesignFile, load_design
 from twmr.errors import ParameterError, SimulationDiverged, UsageError
+from twmr.report.recordings import holds_run
 from twmr.report.sweep import Cache, Job, Outcome, SweepStats, run_jobs, source_fingerprint
 from twmr.report.tables import COLUMNS, STEP_CONVERSION, THESIS_TABLES
 from twmr.report.variants import (
@@ -384,10 +385,11 @@ def run_hil_variant(
     The firmware is generated from the design file (``--design``); a comparison whose design differs from
     it (``--plant`` or ``--ts`` overrides) would compare two different controllers, so it is skipped.
     With ``record_path`` the run is recorded there (MCAP, ``twmr.hil.recording``), a run that fails or
-    falls too (its recording ends with the error), and the entry names the file in ``recording``.
+    falls too (its recording ends with the error), and the entry names the file in ``recording`` when
+    it holds at least one step (``twmr.report.recordings``).
     """
     entry, r = _run_hil_variant(cfg, scen, record_path)
-    if record_path is not None and record_path.is_file():
+    if record_path is not None and holds_run(record_path):  # a run that never stepped recorded nothing to see
         entry["recording"] = str(record_path)
     return entry, r
 

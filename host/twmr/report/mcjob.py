@@ -37,6 +37,7 @@ import numpy as np
 from twmr.errors import UsageError
 from twmr.report.engine import dask_client, n_workers, run_tasks
 from twmr.report.montecarlo import RESULT_COLUMNS, McSpec, concat, simulate_runs, summarise
+from twmr.report.recordings import holds_run
 from twmr.sim.plant import plant as make_plant
 from twmr.sim.uncertainty import COLUMNS
 
@@ -232,9 +233,9 @@ def hil_command(argv: dict[str, Any], sample_path: Path) -> str:
 
 
 def recording_link(sample_path: Path) -> str | None:
-    """The recording of a sample's HIL replay when one has been made (the file exists), else None."""
+    """The recording of a sample's HIL replay when one has been made (it holds a step), else None."""
     rec = recording_of(sample_path)
-    return str(rec) if rec.is_file() else None
+    return str(rec) if holds_run(rec) else None
 
 
 def sample_toml(spec: McSpec, row: dict[str, Any]) -> str:
