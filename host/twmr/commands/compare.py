@@ -18,6 +18,7 @@ from twmr.report.compare import (
     DEFAULT_S_FRAC_GRID,
     DEFAULT_TS_GRID_MS,
     DEFAULT_WORD_GRID,
+    RECORDINGS,
     VARIANTS,
     CompareConfig,
     cpu_count,
@@ -44,7 +45,9 @@ sweeps (each point is one cached run; a run that falls over is a result, 'unstab
              discrete: is eq. 4.45 (eta >= |GBD||xi| + rho) the real boundary?
 
 output (in --out, default out/compare): report.md, report.html (open in a browser),
-compare.json (every number), figures/*.png. Results are cached in build/compare-cache
+compare.json (every number), figures/*.png, and recordings/hil-SCENARIO.mcap: every
+firmware-over-CAN run recorded for Foxglove / PlotJuggler, linked from the report; the
+notable ones (failed, fell, not settled, a first mismatch) are named first. Results are cached in build/compare-cache
 keyed by the design, the scenario and the code, so an interrupted run resumes.
 
 examples:
@@ -179,8 +182,8 @@ def run(args: argparse.Namespace) -> int:
     argv = ["twmr", "compare", *sys.argv[2:]] if sys.argv[1:2] == ["compare"] else None
     if cfg.hil and guest.needs_vm(args.vm, "socketcan", cfg.hil_channel):
         return _in_guest(args, cfg, jobs, cache_dir, out_dir, argv)
-    res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv)
-    _remove_stale_report(out_dir)
+    _remove_stale_report(out_dir)  # before the runs: a recording left from an earlier run must not be linked
+    res = run_compare(cfg, workers=jobs, cache_dir=cache_dir, argv=argv, report_dir=out_dir)
     files = write_report(res, out_dir)
     if args.result_file is not None:  # inside the guest: the host prints the summary
         args.result_file.write_text(json.dumps(finite(res.doc)))
@@ -189,13 +192,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _remove_stale_report(out_dir: Path) -> None:
-    """The figures and report files of an earlier run in ``out_dir`` (so none survives this one)."""
+    """The figures, recordings and report files of an earlier run in ``out_dir`` (so none survives this one)."""
     for name in ("report.md", "report.html", "compare.json"):
         (out_dir / name).unlink(missing_ok=True)
-    figures = out_dir / "figures"
-    if figures.is_dir():
-        for f in figures.glob("*.png"):
-            f.unlink()
+    for sub, pattern in (("figures", "*.png"), (RECORDINGS, "hil-*.mcap")):
+        if (out_dir / sub).is_dir():
+            for f in (out_dir / sub).glob(pattern):
+                f.unlink()
 
 
 def _in_guest(args: argparse.Namespace, cfg: CompareConfig, jobs: int, cache_dir: Path | None, out_dir: Path,
@@ -239,6 +242,14 @@ def _summary(args: argparse.Namespace, doc: dict, files: dict[str, str]) -> int:
         f"runs: {r['total']} ({r['computed']} computed, {r['cached']} cached) on {r['workers']} worker(s), "
         f"{r['wall_s']:.1f} s"
     )
+    out_dir = Path(args.out)  # the document names recordings relative to it
+    for r in doc.get("recordings") or []:
+        if r["notable"]:
+            print(f"notable: {r['scenario']} over CAN: {r['notable']}; recording {out_dir / r['recording']}")
+    recs = doc.get("recordings") or []
+    if recs:
+        print(f"recordings: {len(recs)} firmware-over-CAN run(s) in {out_dir / RECORDINGS} (open in Foxglove; "
+              f"'twmr replay FILE' re-checks one)")  # fmt: skip
     print(f"report: {files['html']} (and {files['markdown']}); numbers: {files['json']}")
     print_written([files["html"], files["markdown"], files["json"], files["figures"]])
     return 0
