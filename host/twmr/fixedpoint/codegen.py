@@ -197,16 +197,30 @@ def protocol_sources() -> tuple[dict[str, bytes], str | None]:
 
 def generate_all(df: DesignFile) -> tuple[dict[str, bytes], list[str]]:
     """Every file of ``firmware/generated/`` and notes about skipped parts."""
+    from twmr.wire import imuframe as imuframe
+    from twmr.wire import odrive as odrive
+
+    files = generate_design(df)
+    proto, note = protocol_sources()
+    files.update(proto)
+    files.update(odrive.generate_c_sources())
+    files.update(imuframe.generate_c_sources())
+    return dict(sorted(files.items())), [note] if note else []
+
+
+def generate_design(df: DesignFile) -> dict[str, bytes]:
+    """The files that depend on the design (not on a DBC alone): the controller, the bus config, the estimator.
+
+    A design's build folder (``twmr.target.verify.config_dir``) holds exactly these; the DBCs' C is the same
+    for every design and comes from ``firmware/generated/``.
+    """
     from twmr.control import estimator as estimator
     from twmr.wire import odrive as odrive
 
     files = generate(df)
-    proto, note = protocol_sources()
-    files.update(proto)
-    files.update(odrive.generate_c_sources())
     files.update(odrive.generate_config(df))
     files.update(estimator.generate_config(df))
-    return dict(sorted(files.items())), [note] if note else []
+    return files
 
 
 def write(files: dict[str, bytes], out_dir: Path) -> list[Path]:

@@ -53,8 +53,11 @@ class VerifyError(TwmrError):
 
 
 def config_dir(df: DesignFile) -> Path:
-    """Folder with ``oismc_config.{h,c}`` for ``df``: the committed firmware/generated/ if it matches, else build/."""
-    files = codegen.generate(df)
+    """Folder with ``df``'s generated constants (``codegen.generate_design``: controller, bus config, estimator).
+
+    The committed firmware/generated/ if they all match it, else build/config-<hash>/.
+    """
+    files = codegen.generate_design(df)
     if not codegen.drifted(files, codegen.GENERATED_DIR):
         return codegen.GENERATED_DIR
     out = BUILD_DIR / f"config-{df.sha256()[:16]}"
