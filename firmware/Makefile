@@ -25,7 +25,12 @@ WARN  := $(TWMR_WARN)
 OPT   ?= -O2 -g
 SAN   := -O1 -g $(TWMR_SAN)
 
+# The bus profile of the design (its generated bus_config.h): odrive adds its sources.
+PROFILE := $(shell sed -n 's/^\#define BUS_PROFILE BUS_PROFILE_\([A-Z]*\)$$/\1/p' $(CFG)/bus_config.h)
 SRCS := $(addprefix $(REPO)/,$(TWMR_CORE_SRCS) $(TWMR_GEN_SRCS)) $(CFG)/$(TWMR_CFG_SRC) $(PORT)/main.c
+ifeq ($(PROFILE),ODRIVE)
+SRCS += $(addprefix $(REPO)/,$(TWMR_ODRIVE_SRCS)) $(CFG)/$(TWMR_ODRIVE_CFG_SRC)
+endif
 INCS := -I$(CORE) -I$(CFG) -I$(GEN)
 
 BIN      := $(BUILD)/twmr-fw-linux

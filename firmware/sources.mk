@@ -11,6 +11,11 @@ TWMR_CONTROLLER_SRCS := firmware/core/oismc.c
 TWMR_GEN_SRCS := firmware/generated/twmr.c
 # Generated from the design by twmr codegen, in the design's folder.
 TWMR_CFG_SRC := oismc_config.c
+# The ODrive bus profile's sources on top of the core (a design whose bus_config.h says
+# BUS_PROFILE_ODRIVE): the estimator and the IMU Sample / CANSimple codecs, plus the
+# design folder's estimator constants.
+TWMR_ODRIVE_SRCS := firmware/core/estimator.c firmware/generated/imu.c firmware/generated/odrive.c
+TWMR_ODRIVE_CFG_SRC := estimator_config.c
 TWMR_INC_DIRS := firmware/core firmware/generated
 # Warnings every build of the core uses (host gcc/clang and arm-none-eabi-gcc alike).
 TWMR_WARN := -std=c11 -Wall -Wextra -Wconversion -Werror -pedantic

@@ -35,12 +35,33 @@
 #include <stdbool.h>
 #include <stdint.h>
 
+#include "bus_config.h" /* generated from the design's [bus]: BUS_PROFILE picks the profile at build time */
 #include "mode.h"
 #include "oismc.h"
 #include "proto.h"
 
-/* The most frames one call can emit (torque, status, telemetry, rejects). */
-#define FW_MAX_OUT_FRAMES (4u)
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+#include "estimator.h"
+#include "f32q.h"
+#endif
+
+/* The most frames one call can emit. twmr: torque, status, telemetry, rejects.
+ * odrive: per axis Clear_Errors / Set_Controller_Mode / Set_Input_Torque / Set_Axis_State
+ * (at most two of them in one call), plus status, telemetry, rejects and identity. */
+#define FW_MAX_OUT_FRAMES_TWMR (4u)
+#define FW_MAX_OUT_FRAMES_ODRIVE (10u)
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+#define FW_MAX_OUT_FRAMES FW_MAX_OUT_FRAMES_ODRIVE
+#else
+#define FW_MAX_OUT_FRAMES FW_MAX_OUT_FRAMES_TWMR
+#endif
+/* ODrive profile, the freshness watchdog of each axis (in RUN, control periods):
+ * no valid Get_Encoder_Estimates for this many periods, or no Heartbeat for
+ * FW_ODRIVE_HEARTBEAT_STALE_TICKS (three of ODrive's default 100 ms periods at
+ * Ts = 5 ms), latches FAULT NODE_STALE. 4 periods as the sensor watchdog
+ * (MODE_WATCHDOG_PERIODS) with encoder estimates every Ts. */
+#define FW_ODRIVE_ENC_STALE_TICKS (4u)
+#define FW_ODRIVE_HEARTBEAT_STALE_TICKS (60u)
 /* Heartbeat period in ticks: 20 x 5 ms = 100 ms. */
 #define FW_HEARTBEAT_TICKS (20u)
 /* TorqueCommand/FwTelemetry.SensorCounter of a frame that answers no sensor set. */
@@ -71,6 +92,19 @@ typedef enum {
     FW_CLOCK_CAN = 1   /* SimClock frames (lockstep HIL): the port calls no fw_on_tick */
 } fw_clock_t;
 
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+#define FW_AXES (2u)
+/* One ODrive axis as the firmware sees it (CANSimple, firmware/can/odrive.dbc). */
+typedef struct {
+    int32_t enc_raw;     /* last valid Pos_Estimate as wheel encoder counts (4096 per wheel turn) */
+    int16_t speed_raw;   /* last valid Vel_Estimate as wheel speed, 2^-9 rad/s */
+    uint32_t enc_age;    /* control periods since the last valid encoder estimates (saturates) */
+    uint32_t hb_age;     /* control periods since the last Heartbeat (saturates) */
+    uint32_t axis_error; /* Axis_Error of the last Heartbeat */
+    uint8_t axis_state;  /* Axis_State of the last Heartbeat */
+} fw_axis;
+#endif
+
 typedef struct {
     const oismc_config *cfg_p;
     proto_state proto;
@@ -84,6 +118,12 @@ typedef struct {
     uint32_t controller_steps; /* calls of oismc_step (the unit test checks it) */
     fw_clock_t clock;          /* FW_CLOCK_PORT unless fw_set_clock said otherwise */
     uint32_t clock_frames;     /* valid SimClock frames taken (a port watches it for its timeout) */
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+    est_state est;            /* the attitude estimator, fed by every valid IMU Sample */
+    fw_axis axis[FW_AXES];    /* left, right */
+    f32q_rejects f32_rejects; /* float32 values from the drives rejected, per class */
+    uint8_t imu_counter;      /* alive counter of the last valid IMU Sample (FwTelemetry.SensorCounter) */
+#endif
 } fw_state;
 
 void fw_init(fw_state *st_p, const oismc_config *cfg_p);
@@ -108,5 +148,9 @@ uint32_t fw_clock_frames(const fw_state *st_p);
 uint32_t fw_rejects(const fw_state *st_p, proto_reject_t why);
 /* Frames skipped inside the alive-counter window (OKSOMELOST) since boot (wrapping uint32). */
 uint32_t fw_lost_frames(const fw_state *st_p);
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+/* float32 values from the drives rejected since boot, per class (each also counted as OUT_OF_RANGE). */
+const f32q_rejects *fw_f32_rejects(const fw_state *st_p);
+#endif
 
 #endif /* TWMR_FW_H */

@@ -38,7 +38,9 @@ typedef enum {
     FW_FAULT_WATCHDOG = 1,   /* MODE_WATCHDOG_PERIODS periods in RUN without a valid sensor set */
     FW_FAULT_TILT_LIMIT = 2, /* |pitch| > MODE_TILT_LIMIT_RAW in RUN: the robot fell over */
     FW_FAULT_TX_FAILED = 3,  /* the port could not queue a frame (bus-off, no buffer) */
-    FW_FAULT_CLOCK_LOST = 4  /* clock from CAN (lockstep HIL): no valid SimClock in RUN for the port's timeout */
+    FW_FAULT_CLOCK_LOST = 4, /* clock from CAN (lockstep HIL): no valid SimClock in RUN for the port's timeout */
+    FW_FAULT_AXIS_ERROR = 5, /* ODrive profile: a Heartbeat in RUN reports a nonzero Axis_Error */
+    FW_FAULT_NODE_STALE = 6  /* ODrive profile: an axis' encoder estimates or heartbeat stopped in RUN (fw.h) */
 } fw_fault_t;
 
 /* HostCommand.ModeRequest values (DBC value table). */

@@ -1,6 +1,7 @@
 /* Frame checks and sensor-set assembly (see proto.h for the order of the checks). */
 #include "proto.h"
 
+#include "bus_config.h"
 #include "twmr.h"
 #include "twmr_e2e.h"
 
@@ -99,6 +100,56 @@ static proto_event proto_event_of(proto_event_kind_t kind)
     return ev;
 }
 
+/* Steps 2-4 for a frame classified as `rx` (step 1): PROTO_REJ_CLASSES when it passes, else the class
+ * to count. On a pass the counter is taken as the new reference. */
+static proto_reject_t proto_gate(proto_state *st_p, proto_rx_t rx, uint16_t data_id, const can_frame_t *frame_p)
+{
+    uint8_t counter;
+    /* 2. DLC */
+    if (frame_p->dlc != CAN_FRAME_DATA_MAX) {
+        return PROTO_REJ_WRONG_DLC;
+    }
+    /* 3. E2E: counter 15 is not a counter (profile 11), then the CRC */
+    counter = (uint8_t)(frame_p->data[1] & 0x0Fu);
+    if (counter == PROTO_COUNTER_INVALID || frame_p->data[0] != proto_e2e_crc(data_id, frame_p->data)) {
+        return PROTO_REJ_BAD_CRC;
+    }
+    /* 4. alive counter, the receive window of E2E profiles 4-7 (twmr.e2e.check_counter):
+     * delta 1 OK, 2..TWMR_E2E_MAX_DELTA_COUNTER OKSOMELOST (accepted, delta - 1
+     * frames counted as lost), 0 REPEATED (rejected, the reference stays: the
+     * replayed frame is old news), else WRONGSEQUENCE (rejected, the reference
+     * moves, so the sequence resynchronises on the next frame). */
+    if (st_p->seen[rx]) {
+        uint8_t delta = proto_counter_delta(st_p->last_counter[rx], counter);
+        if (delta == 0u) {
+            return PROTO_REJ_REPEATED_COUNTER;
+        }
+        if (delta > TWMR_E2E_MAX_DELTA_COUNTER) {
+            st_p->last_counter[rx] = counter;
+            return PROTO_REJ_SKIPPED_COUNTER;
+        }
+        st_p->lost_frames += (uint32_t)(delta - 1u);
+    }
+    st_p->seen[rx] = true;
+    st_p->last_counter[rx] = counter;
+    return PROTO_REJ_CLASSES;
+}
+
+bool proto_accept_protected(proto_state *st_p, proto_rx_t rx, uint16_t data_id, const can_frame_t *frame_p)
+{
+    proto_reject_t why = proto_gate(st_p, rx, data_id, frame_p);
+    if (why != PROTO_REJ_CLASSES) {
+        (void)proto_reject(st_p, why);
+        return false;
+    }
+    return true;
+}
+
+void proto_count_reject(proto_state *st_p, proto_reject_t why)
+{
+    (void)proto_reject(st_p, why);
+}
+
 /* Step 1: which consumed message is this, and its data ID; false if none. */
 static bool proto_classify(const proto_state *st_p, const can_frame_t *frame_p, proto_rx_t *rx_p, uint16_t *data_id_p)
 {
@@ -110,6 +161,7 @@ static bool proto_classify(const proto_state *st_p, const can_frame_t *frame_p, 
         *rx_p = PROTO_RX_COMMAND;
         *data_id_p = TWMR_HOST_COMMAND_E2E_DATA_ID;
         return true;
+#if BUS_PROFILE != BUS_PROFILE_ODRIVE /* the ODrive profile's sensors are the IMU Sample and the drives (fw.c) */
     case TWMR_IMU_FRAME_ID:
         *rx_p = PROTO_RX_IMU;
         *data_id_p = TWMR_IMU_E2E_DATA_ID;
@@ -122,6 +174,7 @@ static bool proto_classify(const proto_state *st_p, const can_frame_t *frame_p, 
         *rx_p = PROTO_RX_WHEEL_RIGHT;
         *data_id_p = TWMR_WHEEL_RIGHT_E2E_DATA_ID;
         return true;
+#endif
     case TWMR_SIM_CLOCK_FRAME_ID:
         *rx_p = PROTO_RX_CLOCK;
         *data_id_p = TWMR_SIM_CLOCK_E2E_DATA_ID;
@@ -219,38 +272,18 @@ proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_
     uint8_t bit;
     bool in_range;
     proto_event ev;
+    proto_reject_t why;
 
     /* 1. ID */
     if (!proto_classify(st_p, frame_p, &rx, &data_id)) {
         return proto_reject(st_p, PROTO_REJ_WRONG_ID);
     }
-    /* 2. DLC */
-    if (frame_p->dlc != CAN_FRAME_DATA_MAX) {
-        return proto_reject(st_p, PROTO_REJ_WRONG_DLC);
+    /* 2.-4. DLC, E2E, alive counter */
+    why = proto_gate(st_p, rx, data_id, frame_p);
+    if (why != PROTO_REJ_CLASSES) {
+        return proto_reject(st_p, why);
     }
-    /* 3. E2E: counter 15 is not a counter (profile 11), then the CRC */
     counter = (uint8_t)(frame_p->data[1] & 0x0Fu);
-    if (counter == PROTO_COUNTER_INVALID || frame_p->data[0] != proto_e2e_crc(data_id, frame_p->data)) {
-        return proto_reject(st_p, PROTO_REJ_BAD_CRC);
-    }
-    /* 4. alive counter, the receive window of E2E profiles 4-7 (twmr.e2e.check_counter):
-     * delta 1 OK, 2..TWMR_E2E_MAX_DELTA_COUNTER OKSOMELOST (accepted, delta - 1
-     * frames counted as lost), 0 REPEATED (rejected, the reference stays: the
-     * replayed frame is old news), else WRONGSEQUENCE (rejected, the reference
-     * moves, so the sequence resynchronises on the next frame). */
-    if (st_p->seen[rx]) {
-        uint8_t delta = proto_counter_delta(st_p->last_counter[rx], counter);
-        if (delta == 0u) {
-            return proto_reject(st_p, PROTO_REJ_REPEATED_COUNTER);
-        }
-        if (delta > TWMR_E2E_MAX_DELTA_COUNTER) {
-            st_p->last_counter[rx] = counter;
-            return proto_reject(st_p, PROTO_REJ_SKIPPED_COUNTER);
-        }
-        st_p->lost_frames += (uint32_t)(delta - 1u);
-    }
-    st_p->seen[rx] = true;
-    st_p->last_counter[rx] = counter;
 
     /* 5. range, and the message's effect */
     if (rx == PROTO_RX_COMMAND) {

@@ -103,6 +103,12 @@ void proto_init(proto_state *st_p);
  * (sensors of the set plus the latched setpoints). *in_p is untouched otherwise. */
 proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_input *in_p);
 
+/* Steps 2-4 (DLC, E2E CRC and counter, alive-counter window) for a frame the caller classified as `rx`
+ * under `data_id` (the ODrive profile's IMU Sample): false, counted in its class, if it fails. */
+bool proto_accept_protected(proto_state *st_p, proto_rx_t rx, uint16_t data_id, const can_frame_t *frame_p);
+/* Count one rejected frame in class `why` (a check made outside proto_on_frame). */
+void proto_count_reject(proto_state *st_p, proto_reject_t why);
+
 /* CRC-8H2F (polynomial 0x2F, MSB first) register update, no init or final XOR. */
 uint8_t proto_crc8_update(uint8_t reg, const uint8_t *data_p, size_t len);
 /* The E2E CRC of an 8-byte frame: CRC-8H2F from 0x00 over data ID low, high, bytes 1..7. */

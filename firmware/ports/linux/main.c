@@ -4,7 +4,8 @@
  *                 [--exit-after-idle-s S]
  *
  * Binds a raw CAN socket to the channel with a kernel filter that passes only
- * standard data frames of the robot's ID block (0x100-0x10F), prints "ready"
+ * standard data frames of the robot's ID block (0x100-0x10F; on the ODrive bus
+ * profile also those of the two axes' node IDs), prints "ready"
  * on stdout, then blocks in ppoll() on the socket and a timerfd: every frame
  * goes to fw_on_frame(), every timer period to fw_on_tick(), and whatever the
  * core returns is written to the socket. SIGTERM/SIGINT end it cleanly (exit
@@ -180,7 +181,11 @@ static int port_parse(int argc, char **argv, port_options *opt_p)
 static int port_open(const char *channel)
 {
     struct sockaddr_can addr;
-    struct can_filter filter;
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+    struct can_filter filter[3];
+#else
+    struct can_filter filter[1];
+#endif
     unsigned int ifindex;
     int fd = socket(PF_CAN, SOCK_RAW, CAN_RAW);
     if (fd < 0) {
@@ -200,9 +205,16 @@ static int port_open(const char *channel)
     /* Only standard (EFF clear) data (RTR clear) frames of the robot's block,
      * like the STM32 port's hardware filter: the core still counts any other
      * ID of the block it does not consume. */
-    filter.can_id = TWMR_ID_BLOCK_BASE;
-    filter.can_mask = TWMR_ID_BLOCK_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG;
-    if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FILTER, &filter, sizeof(filter)) != 0) {
+    filter[0].can_id = TWMR_ID_BLOCK_BASE;
+    filter[0].can_mask = TWMR_ID_BLOCK_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG;
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+    /* and every CANSimple message of the two axes: ID = node_id << 5 | cmd_id */
+    filter[1].can_id = ODRIVE_LEFT_NODE_ID << 5;
+    filter[1].can_mask = 0x7E0u | CAN_EFF_FLAG | CAN_RTR_FLAG;
+    filter[2].can_id = ODRIVE_RIGHT_NODE_ID << 5;
+    filter[2].can_mask = 0x7E0u | CAN_EFF_FLAG | CAN_RTR_FLAG;
+#endif
+    if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FILTER, filter, sizeof(filter)) != 0) {
         fprintf(stderr, "twmr-fw-linux: CAN_RAW_FILTER: %s\n", strerror(errno));
         close(fd);
         return -1;

@@ -90,6 +90,8 @@ class Fault(enum.IntEnum):
     TILT_LIMIT = 2
     TX_FAILED = 3
     CLOCK_LOST = 4
+    AXIS_ERROR = 5  #: ODrive profile: an axis reported an error in its Heartbeat
+    NODE_STALE = 6  #: ODrive profile: an axis' encoder estimates or heartbeat stopped
 
 
 class CommandFrame(NamedTuple):
