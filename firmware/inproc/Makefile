@@ -17,13 +17,23 @@ WARN := -std=c11 -Wall -Wextra -Wconversion -Werror -pedantic
 SAN  := -O1 -g -fno-omit-frame-pointer -fsanitize=undefined,address -fno-sanitize-recover=all
 CORE_SRCS := $(CORE)/proto.c $(CORE)/mode.c $(CORE)/fw.c $(CORE)/oismc.c $(GEN)/twmr.c $(CFG)/oismc_config.c
 INCS := -I$(CORE) -I$(CFG) -I$(GEN)
-HDRS := $(wildcard $(CORE)/*.h) $(GEN)/twmr.h $(GEN)/twmr_e2e.h $(CFG)/oismc_config.h
+HDRS := $(wildcard $(CORE)/*.h) $(GEN)/twmr.h $(GEN)/twmr_e2e.h $(CFG)/oismc_config.h $(CFG)/bus_config.h
+# The design's bus profile (firmware/sources.mk lists the ODrive profile's extra sources).
+include $(REPO)/firmware/sources.mk
+PROFILE := $(shell sed -n 's/^\#define BUS_PROFILE BUS_PROFILE_\([A-Z]*\)$$/\1/p' $(CFG)/bus_config.h)
+ifeq ($(PROFILE),ODRIVE)
+CORE_SRCS += $(addprefix $(REPO)/,$(TWMR_ODRIVE_SRCS)) $(CFG)/$(TWMR_ODRIVE_CFG_SRC)
+endif
 
 LIB    := $(OUT)/libtwmr-fw.so
 REPLAY := $(OUT)/twmr-fw-replay-asan
 
 .PHONY: all clean
+ifeq ($(PROFILE),ODRIVE)
+all: $(LIB) # the fuzz replay harness speaks the twmr profile only
+else
 all: $(LIB) $(REPLAY)
+endif
 
 $(LIB): $(CORE_SRCS) $(REPO)/firmware/inproc/fw_inproc.c $(HDRS)
 	@mkdir -p $(@D)

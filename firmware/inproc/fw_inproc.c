@@ -5,7 +5,8 @@
  * Linux port would put them on the bus. The same core sources as every port (proto.c, mode.c, fw.c,
  * oismc.c + the generated C); built by `make -C firmware/inproc` into build/inproc/.
  *
- * Frames out: up to FW_MAX_OUT_FRAMES, written as ids[i] and data[8 i .. 8 i + 7]; the return value
+ * Frames out: up to FW_MAX_OUT_FRAMES, written as ids[i] and data[8 i .. 8 i + 7] (ids[i] bits 28-31:
+ * 0 for DLC 8, else 1 + the DLC; the core sends standard IDs only); the return value
  * is their count; fw_inproc_on_frame adds 16 x (1 + the rejection class) when the frame was rejected.
  */
 #include <stddef.h>
@@ -23,6 +24,9 @@ unsigned fw_inproc_on_frame(void *st_p, uint32_t id, uint8_t flags, uint8_t dlc,
 unsigned fw_inproc_on_tick(void *st_p, uint32_t *ids_p, uint8_t *data_p);
 unsigned fw_inproc_on_clock_lost(void *st_p, uint32_t *ids_p, uint8_t *data_p);
 void fw_inproc_summary(const void *st_p, uint32_t *rejects_p, uint32_t *counts_p);
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+void fw_inproc_f32_rejects(const void *st_p, uint32_t *counts_p);
+#endif
 
 size_t fw_inproc_state_size(void)
 {
@@ -38,7 +42,9 @@ static unsigned fw_inproc_copy(const fw_out_frames *out_p, uint32_t *ids_p, uint
 {
     unsigned i;
     for (i = 0u; i < out_p->count; i++) {
-        ids_p[i] = out_p->frame[i].id;
+        /* A DLC other than 8 (the ODrive profile's Clear_Errors) as 1 + DLC in bits 28-31. */
+        uint32_t dlc_tag = out_p->frame[i].dlc == CAN_FRAME_DATA_MAX ? 0u : (uint32_t)out_p->frame[i].dlc + 1u;
+        ids_p[i] = out_p->frame[i].id | (dlc_tag << 28);
         memcpy(&data_p[8u * i], out_p->frame[i].data, 8u);
     }
     return out_p->count;
@@ -113,3 +119,15 @@ void fw_inproc_summary(const void *st_p, uint32_t *rejects_p, uint32_t *counts_p
     counts_p[4] = fw_p->proto.incomplete_sets;
     counts_p[5] = fw_p->controller_steps;
 }
+
+#if BUS_PROFILE == BUS_PROFILE_ODRIVE
+/* ODrive profile: the float32 values from the drives rejected, {nan, inf, denormal, range}. */
+void fw_inproc_f32_rejects(const void *st_p, uint32_t *counts_p)
+{
+    const f32q_rejects *r_p = fw_f32_rejects((const fw_state *)st_p);
+    counts_p[0] = r_p->nan;
+    counts_p[1] = r_p->inf;
+    counts_p[2] = r_p->denormal;
+    counts_p[3] = r_p->range;
+}
+#endif

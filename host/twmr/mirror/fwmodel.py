@@ -11,16 +11,30 @@ torque; ``last`` says what happened to the frame (its rejection class).
 
 It is also the reference receiver of the fault campaign and the fuzz oracle:
 whatever it rejects, the firmware must have rejected, in the same class.
+
+The bus profile is the design's (``[bus] profile``, the firmware's
+``BUS_PROFILE``), chosen once at construction: on ``odrive`` the sensors are
+the IMU Sample (``twmr.wire.imuframe``: the estimator twin
+``twmr.control.estimator.step``, then one control step) and the two axes'
+CANSimple Heartbeat / Get_Encoder_Estimates (``twmr.wire.odrive``: float32
+through ``twmr.fixedpoint.f32q``), and the torque goes out as
+Set_Input_Torque per axis, with Set_Controller_Mode / Set_Axis_State /
+Clear_Errors on the mode changes (``_OdriveNodes``, fw.c's
+``BUS_PROFILE_ODRIVE`` parts).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from twmr.control import estimator as est
+from twmr.control.designfile import BusConfig
 from twmr.fixedpoint.formats import FixedPointDesign, OismcConfig
 from twmr.mirror.fwconst import (
     CLOCK_MAX_ADVANCE,
     HEARTBEAT_TICKS,
+    ODRIVE_ENC_STALE_TICKS,
+    ODRIVE_HEARTBEAT_STALE_TICKS,
     REJECT_CLASSES,
     S_WIRE_FRAC,
     S_WIRE_MAX,
@@ -30,8 +44,11 @@ from twmr.mirror.fwconst import (
     WATCHDOG_PERIODS,
 )
 from twmr.mirror.twin import TwinController
+from twmr.sim.imu import ImuSample
 from twmr.sim.sensors import RawInput
 from twmr.wire import e2e as e2e
+from twmr.wire import imuframe as imuframe
+from twmr.wire import odrive as odrive
 from twmr.wire import protocol as proto_mod
 
 WRONG_ID, WRONG_DLC, BAD_CRC, REPEATED, SKIPPED, OUT_OF_RANGE = range(len(REJECT_CLASSES))
@@ -51,6 +68,10 @@ _TX_INDEX = {proto_mod.TORQUE_COMMAND_ID: 0, proto_mod.FW_STATUS_ID: 1, proto_mo
              proto_mod.FW_REJECTS_ID: 3, proto_mod.FW_IDENTITY_ID: 4}  # fmt: skip
 
 
+#: ``FW_AXIS_CMD_*`` of fw.c (ODrive profile): the commands to both axes one call sends.
+AXIS_CLEAR_ERRORS, AXIS_CONTROLLER_MODE, AXIS_STATE = 0x01, 0x02, 0x04
+
+
 @dataclass
 class _Tx:
     """``fw_pending_tx``: what one call sends, each message at most once."""
@@ -60,6 +81,67 @@ class _Tx:
     telemetry: tuple[int, int, int] | None = None  # sensor counter, s1, s2
     rejects: bool = False
     identity: bool = False
+    axis_cmds: int = 0  # ODrive profile: AXIS_* bits
+    axis_state_req: int = odrive.AxisState.IDLE
+
+
+@dataclass
+class _Axis:
+    """``fw_axis``: one ODrive axis as the firmware sees it."""
+
+    enc_raw: int = 0
+    speed_raw: int = 0
+    enc_age: int = ODRIVE_ENC_STALE_TICKS
+    hb_age: int = ODRIVE_HEARTBEAT_STALE_TICKS
+    axis_error: int = 0
+    axis_state: int = 0
+
+
+@dataclass
+class _OdriveNodes:
+    """The ODrive profile's part of the firmware state and its frames (fw.c, ``BUS_PROFILE_ODRIVE``)."""
+
+    bus: BusConfig
+    est_cfg: est.EstConfig
+    est_state: est.EstState = field(default_factory=est.EstState)
+    est_out: est.EstOutput = field(default_factory=est.EstOutput)
+    axes: list[_Axis] = field(default_factory=lambda: [_Axis(), _Axis()])
+    f32_rejects: dict[str, int] = field(default_factory=lambda: {"nan": 0, "inf": 0, "denormal": 0, "range": 0})
+    imu_counter: int = 0
+
+    def __post_init__(self) -> None:
+        b = self.bus
+        self.nodes = (b.left_node_id, b.right_node_id)
+        self.sides = ("left", "right")
+        self.directions = (b.direction_left, b.direction_right)
+        self.torque_scale = odrive.f32q.bus_scales(b).torque
+        self.ids = frozenset(odrive.frame_id(n, c) for n in self.nodes for c in (
+            odrive.CLEAR_ERRORS, odrive.SET_CONTROLLER_MODE, odrive.SET_INPUT_TORQUE, odrive.SET_AXIS_STATE))
+
+    def reset(self) -> None:
+        self.est_state, self.est_out = est.EstState(), est.EstOutput()
+        self.axes = [_Axis(), _Axis()]
+        self.f32_rejects = dict.fromkeys(self.f32_rejects, 0)
+        self.imu_counter = 0
+
+    def axis_frames(self, tx: _Tx, want: frozenset[int] | None) -> list[Sent]:
+        """``fw_flush_axes``: per axis Clear_Errors, Set_Controller_Mode, Set_Input_Torque, Set_Axis_State."""
+        out: list[Sent] = []
+        for a, node in enumerate(self.nodes):
+            frames: list[Sent] = []
+            if tx.axis_cmds & AXIS_CLEAR_ERRORS:
+                frames.append((odrive.frame_id(node, odrive.CLEAR_ERRORS), odrive.encode_clear_errors(0)))
+            if tx.axis_cmds & AXIS_CONTROLLER_MODE:
+                frames.append((odrive.frame_id(node, odrive.SET_CONTROLLER_MODE), odrive.encode_set_controller_mode(
+                    odrive.ControlMode.TORQUE_CONTROL, odrive.InputMode.PASSTHROUGH)))
+            if tx.torque is not None:
+                bits = odrive.f32q.encode(self.directions[a] * tx.torque[1 + a], self.torque_scale)
+                frames.append((odrive.frame_id(node, odrive.SET_INPUT_TORQUE), odrive.encode_set_input_torque(bits)))
+            if tx.axis_cmds & AXIS_STATE:
+                frames.append((odrive.frame_id(node, odrive.SET_AXIS_STATE),
+                               odrive.encode_set_axis_state(tx.axis_state_req)))
+            out += [f for f in frames if want is None or f[0] in want]
+        return out  # fmt: skip
 
 
 @dataclass
@@ -110,6 +192,13 @@ class FirmwareModel:
         self.codec = proto_mod.protocol()
         self._seeds = {fid: e2e.data_id_seed(self.codec.data_ids[proto_mod.frame_name(fid)]) for fid in RX_SLOTS}
         self.twin = TwinController(self.cfg)
+        #: The ODrive profile's nodes (None: the twmr profile), from the design's [bus], chosen once.
+        self.nodes: _OdriveNodes | None = None
+        self.rx_slots = RX_SLOTS
+        if isinstance(fx, FixedPointDesign) and fx.design.bus.profile == "odrive":
+            self.nodes = _OdriveNodes(fx.design.bus, est.estimator_config(fx.design))
+            self.rx_slots = {proto_mod.HOST_COMMAND_ID: 0, proto_mod.SIM_CLOCK_ID: 4}
+            self._seeds[imuframe.IMU_SAMPLE_ID] = e2e.data_id_seed(imuframe.data_id())
         self.reset()
 
     # ------------------------------------------------------------------ fw_init ----
@@ -142,33 +231,43 @@ class FirmwareModel:
         self.last = Verdict("none")
         self.last_torque_raw = (0, 0)
         self.last_torque: tuple[int, int, int, int] | None = None  # sensor counter, left, right, step
+        if self.nodes is not None:
+            self.nodes.reset()
 
     # ------------------------------------------------------------------- proto.c ----
     def _reject(self, why: int) -> Verdict:
         self.rejects[why] += 1
         return Verdict("rejected", why)
 
-    def check(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> Verdict:
-        """``proto_on_frame`` without the fw.c part: the verdict, with the receiver state updated."""
-        rx = None if extended or remote else RX_SLOTS.get(frame_id)
-        if rx is None or (rx == 4 and not self.clock_can):
-            return self._reject(WRONG_ID)
+    def _gate(self, rx: int, frame_id: int, data: bytes) -> int | None:
+        """``proto_gate``: steps 2-4 (DLC, E2E, alive counter); the class to reject in, or None (passed)."""
         if len(data) != 8:
-            return self._reject(WRONG_DLC)
+            return WRONG_DLC
         counter = data[1] & 0xF
         if counter == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(self._seeds[frame_id], data[1:]):
-            return self._reject(BAD_CRC)
+            return BAD_CRC
         if self.seen[rx]:
             status = e2e.check_counter(self.last_counter[rx], counter)  # the one rule (proto.c mirrors it)
             if status is e2e.CounterStatus.REPEATED:
-                return self._reject(REPEATED)
+                return REPEATED
             if status is e2e.CounterStatus.WRONGSEQUENCE:
                 self.last_counter[rx] = counter
-                return self._reject(SKIPPED)
+                return SKIPPED
             if status is e2e.CounterStatus.OKSOMELOST:
                 self.lost_frames += e2e.counter_delta(self.last_counter[rx], counter) - 1
         self.seen[rx] = True
         self.last_counter[rx] = counter
+        return None
+
+    def check(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> Verdict:
+        """``proto_on_frame`` without the fw.c part: the verdict, with the receiver state updated."""
+        rx = None if extended or remote else self.rx_slots.get(frame_id)
+        if rx is None or (rx == 4 and not self.clock_can):
+            return self._reject(WRONG_ID)
+        why = self._gate(rx, frame_id, data)
+        if why is not None:
+            return self._reject(why)
+        counter = data[1] & 0xF
         if rx == 0:
             request = data[1] >> 4
             pos, head = _s32(data, 2), _s16(data, 6)
@@ -234,11 +333,22 @@ class FirmwareModel:
     # ---------------------------------------------------------------------- fw.c ----
     def _zero_torque(self, tx: _Tx) -> None:
         tx.torque = (UNSOLICITED, 0, 0, self.steps_done & 0xFFFF)
+        if self.nodes is not None:  # and both axes to IDLE
+            tx.axis_cmds |= AXIS_STATE
+            tx.axis_state_req = odrive.AxisState.IDLE
 
     def _tick_into(self, tx: _Tx) -> None:
         if self._tick_mode():
             self._zero_torque(tx)
             tx.status = True
+        if self.nodes is not None:  # fw_odrive_tick: the freshness watchdog of each axis
+            stale = False
+            for ax in self.nodes.axes:
+                ax.enc_age = min(ax.enc_age + 1, ODRIVE_ENC_STALE_TICKS)
+                ax.hb_age = min(ax.hb_age + 1, ODRIVE_HEARTBEAT_STALE_TICKS)
+                stale = stale or ax.enc_age >= ODRIVE_ENC_STALE_TICKS or ax.hb_age >= ODRIVE_HEARTBEAT_STALE_TICKS
+            if stale and self.mode == proto_mod.Mode.RUN:
+                self._latch(proto_mod.Fault.NODE_STALE, tx)
         self.ticks_since_heartbeat += 1
         if self.ticks_since_heartbeat >= HEARTBEAT_TICKS:
             self.ticks_since_heartbeat = 0
@@ -256,7 +366,12 @@ class FirmwareModel:
         out: list[Sent] = []
         c = self.tx_counter
         want = self.listening
-        if tx.torque is not None:
+        if self.nodes is not None:
+            out += self.nodes.axis_frames(tx, want)
+            if tx.torque is not None:
+                self.last_torque_raw = (tx.torque[1], tx.torque[2])
+                self.last_torque = tx.torque
+        elif tx.torque is not None:
             sc, tl, tr, step = tx.torque
             if want is None or proto_mod.TORQUE_COMMAND_ID in want:
                 out.append((proto_mod.TORQUE_COMMAND_ID, self.torque_frame(c[0], sc, tl, tr, step)))
@@ -308,8 +423,10 @@ class FirmwareModel:
         self.steps_done += 1
         pitch = self.pending[0]
         self.stepped = True
-        if self.mode == proto_mod.Mode.RUN and abs(pitch) > TILT_LIMIT_RAW:
-            self._fault(proto_mod.Fault.TILT_LIMIT)
+        tilted = self.mode == proto_mod.Mode.RUN and abs(pitch) > TILT_LIMIT_RAW
+        if tilted and self._fault(proto_mod.Fault.TILT_LIMIT) and self.nodes is not None:
+            tx.axis_cmds |= AXIS_STATE  # this step's torque is zero already; the drives go to IDLE
+            tx.axis_state_req = odrive.AxisState.IDLE
         tl = tr = s1 = s2 = 0
         if self.mode == proto_mod.Mode.RUN:
             p = self.pending
@@ -324,9 +441,61 @@ class FirmwareModel:
         tx.telemetry = (set_counter, s1, s2)
         tx.status = True
 
+    def _latch(self, fault: proto_mod.Fault, tx: _Tx) -> None:
+        if self._fault(fault):
+            self._zero_torque(tx)
+            tx.status = True
+
+    def _odrive_frame(self, frame_id: int, data: bytes, tx: _Tx) -> Verdict | None:
+        """``fw_odrive_frame``: the IMU Sample and the two axes' CANSimple frames; None for any other frame."""
+        nodes = self.nodes
+        assert nodes is not None
+        if frame_id == imuframe.IMU_SAMPLE_ID:
+            why = self._gate(1, frame_id, data)
+            if why is not None:
+                return self._reject(why)
+            gy, gz, ax = imuframe.channels(data)
+            o = nodes.est_out
+            left, right = nodes.axes
+            est.step(nodes.est_cfg, nodes.est_state, ImuSample(0, gy, gz, ax, 0, 0), left.speed_raw, right.speed_raw, o)
+            self.pending = [o.pitch_raw, o.pitch_rate_raw, o.yaw_rate_raw, left.enc_raw, right.enc_raw,
+                            left.speed_raw, right.speed_raw]  # fmt: skip
+            nodes.imu_counter = data[1] & 0xF
+            self._control_step(nodes.imu_counter, tx)
+            tx.rejects = sum(self.rejects) != self.rejects_reported
+            return Verdict("step")
+        node, cmd = frame_id >> odrive.CMD_ID_BITS, frame_id & odrive.CMD_ID_MASK
+        if node not in nodes.nodes:
+            return None
+        a = nodes.nodes.index(node)
+        if cmd not in (odrive.HEARTBEAT, odrive.GET_ENCODER_ESTIMATES):
+            return self._reject(WRONG_ID)
+        if len(data) != 8:
+            return self._reject(WRONG_DLC)
+        axis = nodes.axes[a]
+        if cmd == odrive.GET_ENCODER_ESTIMATES:
+            ws = odrive.wheel_sample(nodes.bus, nodes.sides[a], odrive.decode_encoder_estimates(data))
+            if not ws.ok:
+                for status in (ws.pos_status, ws.vel_status):
+                    if status != odrive.f32q.Status.OK:
+                        nodes.f32_rejects[status.name.lower()] += 1
+                return self._reject(OUT_OF_RANGE)
+            axis.enc_raw, axis.speed_raw, axis.enc_age = ws.enc_raw, ws.speed_raw, 0
+            return Verdict("sensor")
+        hb = odrive.decode_heartbeat(data)
+        axis.axis_error, axis.axis_state, axis.hb_age = hb.axis_error, hb.axis_state, 0
+        if hb.axis_error != 0 and self.mode == proto_mod.Mode.RUN:
+            self._latch(proto_mod.Fault.AXIS_ERROR, tx)
+        return Verdict("sensor")
+
     def on_frame(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> list[Sent]:
         """``fw_on_frame``: the frames the firmware sends in answer to this one (often none)."""
         tx = _Tx()
+        if self.nodes is not None and not extended and not remote:
+            v = self._odrive_frame(frame_id, data, tx)
+            if v is not None:
+                self.last = v
+                return self._flush(tx)
         v = self.last = self.check(frame_id, data, extended=extended, remote=remote)
         if v.kind == "step":
             self._control_step(self.pending_counter, tx)
@@ -338,6 +507,9 @@ class FirmwareModel:
                 self.mode, self.missed_periods, self.stepped = proto_mod.Mode.RUN, 0, False
                 self.twin.reset()
                 tx.status = True
+                if self.nodes is not None:  # torque passthrough, then closed loop
+                    tx.axis_cmds = AXIS_CONTROLLER_MODE | AXIS_STATE
+                    tx.axis_state_req = odrive.AxisState.CLOSED_LOOP_CONTROL
             elif req == proto_mod.ModeRequest.DISABLE and self.mode == proto_mod.Mode.RUN:
                 self.mode = proto_mod.Mode.IDLE
                 self._zero_torque(tx)
@@ -345,6 +517,8 @@ class FirmwareModel:
             elif req == proto_mod.ModeRequest.CLEAR_FAULT and self.mode == proto_mod.Mode.FAULT:
                 self.mode, self.fault = proto_mod.Mode.IDLE, proto_mod.Fault.NONE
                 tx.status = True
+                if self.nodes is not None:
+                    tx.axis_cmds = AXIS_CLEAR_ERRORS
         elif v.kind == "clock":
             self.clock_frames += 1
             for _ in range(self._ticks):

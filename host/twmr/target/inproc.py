@@ -57,12 +57,21 @@ FUZZ_IDS = (0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106, 0x107, 0x108, 0x109
 FUZZ_PROGRAM_MAX = 1 << 20
 
 
-def build(*, quiet: bool = True) -> Path:
-    """Build the shared library and the sanitizer replay executable (``make -C firmware/inproc``)."""
-    r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc")], capture_output=quiet, text=True)
+def build(*, quiet: bool = True, cfg_dir: Path | None = None, build_dir: Path | None = None) -> Path:
+    """Build the shared library and the sanitizer replay executable (``make -C firmware/inproc``).
+
+    ``cfg_dir``: a design's generated constants (``twmr.target.verify.config_dir``; its ``bus_config.h``
+    picks the profile), built under ``build_dir`` (default ``build/``); returns the library's path.
+    """
+    args = ["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc")]
+    if cfg_dir is not None:
+        args.append(f"CFG={cfg_dir.resolve()}")
+    if build_dir is not None:
+        args.append(f"BUILD={build_dir.resolve()}")
+    r = subprocess.run(args, capture_output=quiet, text=True)
     if r.returncode != 0:
         raise HilError(f"building the in-process firmware failed: {(r.stderr or '').strip()[-400:]}")
-    return LIBRARY
+    return LIBRARY if build_dir is None else build_dir.resolve() / "inproc" / LIBRARY.name
 
 
 class InProcessFirmware:
@@ -103,7 +112,12 @@ class InProcessFirmware:
 
     def _out(self, count: int) -> list[Frame]:
         raw = bytes(self._data)
-        return [(int(self._ids[i]), raw[8 * i : 8 * i + 8]) for i in range(count)]
+        out: list[Frame] = []
+        for i in range(count):
+            tagged = int(self._ids[i])
+            dlc = 8 if tagged >> 28 == 0 else (tagged >> 28) - 1  # fw_inproc_copy: a DLC other than 8
+            out.append((tagged & 0x0FFFFFFF, raw[8 * i : 8 * i + dlc]))
+        return out
 
     def start(self) -> list[Frame]:
         """Boot: ``fw_init`` (+ the clock), then the frames a port sends once it can (FwIdentity)."""
@@ -137,6 +151,14 @@ class InProcessFirmware:
             "steps": int(cnt[0]), "mode": int(cnt[1]), "fault": int(cnt[2]), "lost_frames": int(cnt[3]),
             "incomplete_sets": int(cnt[4]), "controller_steps": int(cnt[5]),
         }  # fmt: skip
+
+    def f32_rejects(self) -> dict[str, int]:
+        """ODrive profile: float32 values from the drives rejected per class (``fw_f32_rejects``)."""
+        fn = self._lib.fw_inproc_f32_rejects  # AttributeError on a twmr-profile library
+        cnt = (ctypes.c_uint32 * 4)()
+        fn.argtypes = (ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint32))
+        fn(self._state, cnt)
+        return dict(zip(("nan", "inf", "denormal", "range"), map(int, cnt), strict=True))
 
     def kill(self) -> None:
         """The process dies: its state is gone, no summary (``start`` boots a fresh one)."""

@@ -120,6 +120,12 @@ def decode(data: bytes | bytearray) -> ImuFrame:
     return ImuFrame(counter, gy, gz, ax)
 
 
+def channels(data: bytes | bytearray) -> tuple[int, int, int]:
+    """(gyro y, gyro z, accel x) of a payload already checked (no DLC/CRC check: the firmware model's path)."""
+    gy, gz, ax = _S_PAYLOAD.unpack_from(data, 2)
+    return gy, gz, ax
+
+
 def _e2e_header() -> str:
     return "\n".join([
         "/* The E2E data ID of firmware/can/imu.dbc (DBC attribute E2EDataID).",

@@ -1,0 +1,218 @@
+"""The firmware core on the ODrive bus profile against the one oracle (FirmwareModel), frame for frame.
+
+The core is built in-process (firmware/inproc) from design/odrive.toml's generated constants, so its
+bus_config.h selects BUS_PROFILE_ODRIVE; the model is chosen by the same design's [bus] profile.
+"""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import pytest
+
+from twmr.control.designfile import DesignFile, load_design
+from twmr.fixedpoint.formats import fixed_point_design
+from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
+from twmr.target import inproc, verify
+from twmr.wire import imuframe, odrive
+from twmr.wire import protocol as proto_mod
+from twmr.wire.odrive import AxisError, AxisState
+
+REPO = Path(__file__).resolve().parents[1]
+DESIGN = REPO / "design" / "odrive.toml"
+CODEC = proto_mod.protocol()
+NAN, INF, DENORMAL = 0x7FC00000, 0x7F800000, 0x00000001
+Sent = tuple[int, bytes]
+
+
+@pytest.fixture(scope="module")
+def design() -> DesignFile:
+    return load_design(DESIGN)
+
+
+@pytest.fixture(scope="module")
+def library(design: DesignFile, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return inproc.build(cfg_dir=verify.config_dir(design), build_dir=tmp_path_factory.mktemp("odrive"))
+
+
+class Pair:
+    """The C core and the model side by side: every frame goes into both, and their answers must agree."""
+
+    def __init__(self, library: Path, design: DesignFile) -> None:
+        self.fw = inproc.InProcessFirmware(library)
+        self.model = FirmwareModel(fixed_point_design(design))
+        self.bus = design.bus
+        assert self.fw.start() == self.model.on_boot()
+        self.counters = {proto_mod.HOST_COMMAND_ID: 0, proto_mod.SIM_CLOCK_ID: 0, imuframe.IMU_SAMPLE_ID: 0}
+
+    def send(self, fid: int, data: bytes) -> list[Sent]:
+        got = self.fw.send(fid, data)
+        want = self.model.on_frame(fid, data)
+        assert got == want, (hex(fid), data.hex())
+        v = self.model.last
+        assert self.fw.last_reject == (REJECT_CLASSES[v.reject] if v.rejected and v.reject is not None else None)
+        return got
+
+    def _next(self, fid: int) -> int:
+        c = self.counters[fid]
+        self.counters[fid] = (c + 1) % 15
+        return c
+
+    def command(self, request: int) -> list[Sent]:
+        return self.send(proto_mod.HOST_COMMAND_ID, CODEC.encode_command(self._next(proto_mod.HOST_COMMAND_ID),
+                                                                          request))  # fmt: skip
+
+    def clock(self, tick: int) -> list[Sent]:
+        return self.send(proto_mod.SIM_CLOCK_ID, CODEC.encode_clock(self._next(proto_mod.SIM_CLOCK_ID), tick))
+
+    def imu(self, gy: int, gz: int, ax: int) -> list[Sent]:
+        return self.send(imuframe.IMU_SAMPLE_ID, imuframe.encode(self._next(imuframe.IMU_SAMPLE_ID), gy, gz, ax))
+
+    def encoder(self, side: int, pos_bits: int, vel_bits: int) -> list[Sent]:
+        node = (self.bus.left_node_id, self.bus.right_node_id)[side]
+        return self.send(odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES),
+                         odrive.encode_encoder_estimates(pos_bits, vel_bits))  # fmt: skip
+
+    def heartbeat(self, side: int, error: int = 0, state: int = AxisState.CLOSED_LOOP_CONTROL) -> list[Sent]:
+        node = (self.bus.left_node_id, self.bus.right_node_id)[side]
+        return self.send(odrive.frame_id(node, odrive.HEARTBEAT), odrive.encode_heartbeat(error, state))
+
+    def step(self, k: int, pos: float = 0.0, vel: float = 0.0, imu: tuple[int, int, int] = (0, 0, 8192)) -> list[Sent]:
+        self.clock(k)
+        if k % 20 == 0:
+            self.heartbeat(0)
+            self.heartbeat(1)
+        self.encoder(0, odrive.f32_bits(pos), odrive.f32_bits(vel))
+        self.encoder(1, odrive.f32_bits(-pos), odrive.f32_bits(-vel))
+        return self.imu(*imu)
+
+
+def _ids(frames: list[Sent]) -> list[int]:
+    return [f for f, _ in frames]
+
+
+def test_enable_arms_both_axes_in_torque_mode_then_each_step_sends_two_torques(
+    library: Path, design: DesignFile
+) -> None:
+    p = Pair(library, design)
+    p.step(0)
+    out = p.command(proto_mod.ModeRequest.ENABLE)
+    n0, n1 = design.bus.left_node_id, design.bus.right_node_id
+    assert _ids(out) == [odrive.frame_id(n0, odrive.SET_CONTROLLER_MODE), odrive.frame_id(n0, odrive.SET_AXIS_STATE),
+                         odrive.frame_id(n1, odrive.SET_CONTROLLER_MODE), odrive.frame_id(n1, odrive.SET_AXIS_STATE),
+                         proto_mod.FW_STATUS_ID]  # fmt: skip
+    assert out[0][1] == odrive.encode_set_controller_mode(1, 1)
+    assert out[1][1] == odrive.encode_set_axis_state(AxisState.CLOSED_LOOP_CONTROL)
+    for k in range(1, 40):
+        out = p.step(k, pos=0.01 * k, vel=0.2, imu=(30, -5, 8192 // 50))
+        torques = [odrive.frame_id(n0, odrive.SET_INPUT_TORQUE), odrive.frame_id(n1, odrive.SET_INPUT_TORQUE)]
+        assert _ids(out)[:2] == torques
+    assert p.model.mode == proto_mod.Mode.RUN
+    tl, tr = p.model.last_torque_raw
+    assert (tl, tr) != (0, 0)
+    # direction * torque / gear ratio: the right motor is mirrored
+    left = odrive.bits_f32(odrive.decode_set_input_torque(out[0][1]))
+    right = odrive.bits_f32(odrive.decode_set_input_torque(out[1][1]))
+    assert left == pytest.approx(tl / 256 / design.bus.gear_ratio, rel=1e-6)
+    assert right == pytest.approx(-tr / 256 / design.bus.gear_ratio, rel=1e-6)
+
+
+@pytest.mark.parametrize(("bits", "cls"), [(NAN, "nan"), (INF, "inf"), (0xFF800000, "inf"), (DENORMAL, "denormal"),
+                                          (0x80000001, "denormal"), (0x7F7FFFFF, "range")])  # fmt: skip
+def test_bad_floats_from_a_drive_are_rejected_and_counted_in_their_class(
+    library: Path, design: DesignFile, bits: int, cls: str
+) -> None:
+    p = Pair(library, design)
+    p.step(0, pos=1.0, vel=2.0)
+    assert p.model.nodes is not None
+    before = p.model.nodes.axes[0].enc_raw
+    p.encoder(0, bits, odrive.f32_bits(0.5))
+    assert p.fw.last_reject == "out_of_range"
+    p.encoder(0, odrive.f32_bits(0.5), bits)
+    nodes = p.model.nodes
+    assert nodes is not None
+    assert p.fw.f32_rejects() == nodes.f32_rejects == {**dict.fromkeys(("nan", "inf", "denormal", "range"), 0), cls: 2}
+    assert nodes.axes[0].enc_raw == before
+    assert p.fw.summary()["rejects"]["out_of_range"] == 2
+
+
+def test_an_axis_error_latches_fault_and_idles_both_axes_then_clear_sends_clear_errors(
+    library: Path, design: DesignFile
+) -> None:
+    p = Pair(library, design)
+    p.step(0)
+    p.command(proto_mod.ModeRequest.ENABLE)
+    p.step(1)
+    out = p.heartbeat(1, error=AxisError.WATCHDOG_TIMER_EXPIRED, state=AxisState.IDLE)
+    n0, n1 = design.bus.left_node_id, design.bus.right_node_id
+    assert _ids(out) == [odrive.frame_id(n0, odrive.SET_INPUT_TORQUE), odrive.frame_id(n0, odrive.SET_AXIS_STATE),
+                         odrive.frame_id(n1, odrive.SET_INPUT_TORQUE), odrive.frame_id(n1, odrive.SET_AXIS_STATE),
+                         proto_mod.FW_STATUS_ID]  # fmt: skip
+    assert out[1][1] == odrive.encode_set_axis_state(AxisState.IDLE)
+    assert p.fw.summary()["fault"] == proto_mod.Fault.AXIS_ERROR == p.model.fault
+    out = p.command(proto_mod.ModeRequest.CLEAR_FAULT)
+    assert _ids(out) == [odrive.frame_id(n0, odrive.CLEAR_ERRORS), odrive.frame_id(n1, odrive.CLEAR_ERRORS),
+                         proto_mod.FW_STATUS_ID]  # fmt: skip
+    assert out[0][1] == b"\0"
+
+
+def test_a_stale_encoder_stream_latches_node_stale_after_four_periods(library: Path, design: DesignFile) -> None:
+    p = Pair(library, design)
+    p.step(0)
+    p.command(proto_mod.ModeRequest.ENABLE)
+    for k in range(1, 4):
+        p.clock(k)
+        p.encoder(0, 0, 0)  # the right axis stays silent
+        p.imu(0, 0, 0)
+        assert p.model.mode == proto_mod.Mode.RUN, k
+    p.clock(4)
+    p.encoder(0, 0, 0)
+    p.imu(0, 0, 0)
+    assert p.model.mode == proto_mod.Mode.FAULT
+    assert p.fw.summary()["fault"] == proto_mod.Fault.NODE_STALE == p.model.fault
+
+
+def test_random_traffic_with_faults_agrees_frame_for_frame(library: Path, design: DesignFile) -> None:
+    seed = 20261215
+    rng = random.Random(seed)
+    p = Pair(library, design)
+    specials = (NAN, INF, DENORMAL, 0x7F7FFFFF, 0x80000000, 0)
+    requests = (proto_mod.ModeRequest.ENABLE, proto_mod.ModeRequest.DISABLE, proto_mod.ModeRequest.CLEAR_FAULT,
+                proto_mod.ModeRequest.NONE, proto_mod.ModeRequest.IDENTIFY)  # fmt: skip
+    n0 = design.bus.left_node_id
+    for k in range(600):
+        p.clock(k)
+        for side in (0, 1):
+            if rng.random() < 0.9:
+                pos = rng.choice(specials) if rng.random() < 0.05 else odrive.f32_bits(rng.uniform(-50, 50))
+                p.encoder(side, pos, odrive.f32_bits(rng.uniform(-30, 30)))
+        if rng.random() < 0.06:
+            p.heartbeat(rng.randrange(2), error=AxisError.MISSING_INPUT if rng.random() < 0.2 else 0)
+        if rng.random() < 0.03:
+            p.command(rng.choice(requests))
+        if rng.random() < 0.03:  # junk: an unknown command of a node, a short heartbeat, a bad IMU CRC
+            junk = rng.randrange(3)
+            if junk == 0:
+                p.send(odrive.frame_id(n0, 0x17), bytes(8))
+            elif junk == 1:
+                p.send(odrive.frame_id(n0, odrive.HEARTBEAT), bytes(4))
+            else:
+                bad = bytearray(imuframe.encode(p.counters[imuframe.IMU_SAMPLE_ID], 1, 2, 3))
+                bad[0] ^= 0x01
+                p.send(imuframe.IMU_SAMPLE_ID, bytes(bad))
+        gy, gz, ax = (rng.randrange(-32768, 32768) for _ in range(3))
+        p.imu(gy, gz, ax)
+    s = p.fw.summary()
+    assert s["rejects"] == p.model.reject_counts()
+    assert (s["steps"], s["mode"], s["fault"]) == (p.model.steps_done, int(p.model.mode), int(p.model.fault))
+    assert p.model.nodes is not None and p.fw.f32_rejects() == p.model.nodes.f32_rejects
+    assert sum(p.model.reject_counts().values()) > 10, f"seed {seed}: too little was rejected to mean anything"
+    assert p.model.controller_steps > 50, f"seed {seed}"
+
+
+def test_twmr_sensor_frames_are_wrong_id_on_this_profile(library: Path, design: DesignFile) -> None:
+    p = Pair(library, design)
+    for fid, data in zip(proto_mod.SENSOR_IDS, CODEC.encode_sensors(0, 0, 0, 0, 0, 0, 0, 0), strict=True):
+        p.send(fid, data)
+        assert p.fw.last_reject == "wrong_id"
