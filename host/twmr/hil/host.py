@@ -76,7 +76,11 @@ class Actuator:
 
     def take(self, t_s: float, torque_left_raw: int, torque_right_raw: int) -> None:
         """An accepted TorqueCommand took effect at ``t_s``."""
-        self.torque = (torque_left_raw * TORQUE_LSB_NM, torque_right_raw * TORQUE_LSB_NM)
+        self.take_nm(t_s, torque_left_raw * TORQUE_LSB_NM, torque_right_raw * TORQUE_LSB_NM)
+
+    def take_nm(self, t_s: float, torque_left_nm: float, torque_right_nm: float) -> None:
+        """A wheel torque (N*m) took effect at ``t_s`` (the ODrive profile: what the simulated axes apply)."""
+        self.torque = (torque_left_nm, torque_right_nm)
         self.torque_t = t_s
         self.changes.append((t_s, *self.torque))
 

@@ -70,12 +70,14 @@ from twmr.errors import HilError, SimulationDiverged, UsageError
 from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
 from twmr.hil.firmware import ExitSummary, Firmware, FirmwareProcess
 from twmr.hil.host import Actuator, FaultReport, HostReceiver
+from twmr.hil.odrivesim import OdriveRig
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
 from twmr.sim.continuous import SimResult
+from twmr.sim.imu import PRE_ROLL_S
 from twmr.sim.plant import FloatArray, Plant, plant
 from twmr.sim.sampled import SampledLoop
 from twmr.sim.scenarios import Scenario, scenario
-from twmr.sim.sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, TORQUE_LSB_NM
+from twmr.sim.sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, TORQUE_LSB_NM, RawInput
 from twmr.wire import e2e as e2e
 from twmr.wire import identity as identity
 from twmr.wire import protocol as proto_mod
@@ -213,7 +215,7 @@ def firmware_for(df: DesignFile) -> Path:
     else:
         out = REPO_ROOT / "build" / f"fw-{df.sha256()[:16]}"
         exe, make_args = out / "twmr-fw-linux", [f"BUILD={out}", f"CFG={cfg}", str(out / "twmr-fw-linux")]
-    if not exe.exists() or any(exe.stat().st_mtime < f.stat().st_mtime for f in cfg.glob("oismc_config.*")):
+    if not exe.exists() or any(exe.stat().st_mtime < f.stat().st_mtime for f in cfg.glob("*_config.*")):
         cmd = ["make", "-s", "-C", str(REPO_ROOT / "firmware"), *make_args]
         r = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if r.returncode != 0:
@@ -323,6 +325,20 @@ class HilLoop:
         self.pos_raw, self.head_raw = refs_raw(scen, 0.0)
         self.fw_exit: ExitSummary | None = None
         self.limit_raw = fx.config.torque_limit_raw
+        # The bus profile, chosen once (the firmware's BUS_PROFILE): twmr sends the sensor set of
+        # twmr.dbc; odrive puts simulated ODrive axes and the raw IMU on the bus (twmr.hil.odrivesim).
+        self.rig: OdriveRig | None = None
+        self.pre_roll_steps = 0
+        self._sensor_frames: Callable[[int, float, RawInput], Sequence[tuple[int, bytes]]] = self._twmr_sensors
+        self._reaches_core: Callable[[Frame], bool] = _reaches_core
+        if fx.design.bus.profile == "odrive":
+            self.pre_roll_steps = round(PRE_ROLL_S / self.ts)
+            self.rig = OdriveRig(fx.design, pl.params, start_s=-self.pre_roll_steps * self.ts)
+            self._sensor_frames = self._odrive_sensors
+            self._reaches_core = self.rig.reaches_core
+            self.run_ids = (*self.run_ids[1:], *self.rig.command_ids)  # the drives' commands, not TorqueCommand
+            if telemetry:
+                self.run_ids = (*FW_IDS[1:], *self.rig.command_ids)
 
     # ---------------------------------------------------------------- the host's frames ----
     def listen(self, ids: Sequence[int]) -> None:
@@ -401,7 +417,7 @@ class HilLoop:
                 self.forged[(fid, w.data)] += 1  # the host hears it too
             if not alive:
                 continue
-            if not _reaches_core(w):
+            if not self._reaches_core(w):
                 # The port's receive filter (kernel CAN_RAW_FILTER, the STM32's acceptance filter) passes
                 # only standard data frames of the robot's ID block: the rest never reach the core.
                 if rep is not None:
@@ -491,6 +507,10 @@ class HilLoop:
     def _host_frame(self, g: Frame) -> None:
         """What reaches the host: its checks, then the actuator (torque) and the monitor (status)."""
         fid, data = g.arbitration_id, g.data
+        if self.rig is not None and self.rig.on_command(fid, data, g.timestamp):
+            # odrive profile: a command to a simulated axis; the plant gets what the axes apply
+            self.actuator.take_nm(g.timestamp, *self.rig.wheel_torques_nm())
+            return
         accepted = self.host.accept(fid, data)
         rep = self.report
         if rep is not None and (g.origin != "own" or (g.corrupted and not g.valid)):
@@ -569,6 +589,36 @@ class HilLoop:
                 self._mismatch(step, exp, f.data, "differs from the model")
             self._from_firmware(Frame(f.arbitration_id, f.data, self.t_now), step)
             return True
+
+    # ------------------------------------------------------------- the bus profile ----
+    def _twmr_sensors(self, k: int, t: float, raw: RawInput) -> Sequence[tuple[int, bytes]]:
+        """twmr profile: Imu, WheelLeft, WheelRight of set k (alive counter k mod 15)."""
+        return tuple(zip(proto_mod.SENSOR_IDS, self.codec.encode_input(k % COUNTER_MOD, raw), strict=True))
+
+    def _odrive_sensors(self, k: int, t: float, raw: RawInput) -> Sequence[tuple[int, bytes]]:
+        """odrive profile: the axes' cyclic frames due, then the IMU Sample (torque held over the period)."""
+        assert self.rig is not None
+        return self.rig.frames(t, self.loop.x, raw, self.actuator.held_at_start, self.scen.disturbances)
+
+    def pre_roll(self) -> None:
+        """odrive profile: the robot held still at x(0) for PRE_ROLL_S before ENABLE, the firmware in IDLE.
+
+        Its estimator starts from boot as on the bench (twmr.sim.imu.PRE_ROLL_S); the periods carry no SimClock
+        (IDLE has no watchdog), so the run's tick 0 still comes first. Every firmware frame is predicted.
+        """
+        rig = self.rig
+        if rig is None or self.pre_roll_steps == 0:
+            return
+        self.listen(rig.command_ids)
+        raw0 = self.loop.sample()
+        for j in range(-self.pre_roll_steps, 0):
+            self.t_now = j * self.ts
+            for fid, data in rig.frames(self.t_now, self.loop.x, raw0, (0.0, 0.0), None):
+                self.send(fid, data)
+            self.bus.advance(self.t_now + self.ts)
+            self.exchange(j)
+        self.t_now = 0.0
+        self.actuator.changes.clear()  # the axes were idle: no torque reached the plant
 
     # -------------------------------------------------------------------- the run ----
     def identify(self) -> None:
@@ -699,6 +749,7 @@ class HilLoop:
             self.listen(FW_IDS)  # bus first, so that no firmware frame is missed
             self.start_firmware()
             self.identify()
+            self.pre_roll()
             self.enable()
             t0_wall = time.monotonic()
             for k in range(self.n):
@@ -718,11 +769,11 @@ class HilLoop:
                     if wait > 0:
                         time.sleep(wait)
                 set_counter = k % COUNTER_MOD
-                frames = self.codec.encode_input(set_counter, raw)
+                frames = self._sensor_frames(k, t, raw)
                 t_sent = time.monotonic() if not self.strict else 0.0
                 if self.sim_clock:  # the period of set k begins: tick k (the first one sets the reference)
                     self.clock(k)
-                for fid, data in zip(proto_mod.SENSOR_IDS, frames, strict=True):
+                for fid, data in frames:
                     self.send(fid, data)
                 self.bus.advance(t + ts)
                 c2 = perf()
@@ -964,6 +1015,9 @@ def run_hil(
     if isinstance(firmware, Path) and firmware == DEFAULT_FIRMWARE:
         firmware = firmware_for(df)
     spec = None if faults is None else faults if isinstance(faults, FaultSpec) else FaultSpec.parse(faults)
+    if df.bus.profile == "odrive" and (mode != "lockstep" or firmware is None or spec is not None or sample):
+        raise UsageError("the odrive bus profile runs in lockstep with a firmware the runner starts, "
+                         "without --faults or --sample (not built yet)")  # fmt: skip
     if spec is not None:
         if mode != "lockstep":
             raise UsageError("faults need --mode lockstep: in real time the firmware's clock makes them unrepeatable")

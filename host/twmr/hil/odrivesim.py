@@ -19,9 +19,16 @@ simulated time, no wall clock):
 
 The encoder estimates come from the plant's wheel angle and speed relative
 to the chassis through the gear ratio and direction, rounded to float32 as
-the ODrive's own float32 estimator holds them. The HIL integration (one
-simulated node per side inside the single loop) waits for the one-loop
-rewrite; this module is the node model it plugs in.
+the ODrive's own float32 estimator holds them.
+
+``OdriveRig`` is what the one HIL loop (``twmr.hil.loop.HilLoop``) puts on
+the bus in place of the robot on the ``odrive`` bus profile, chosen once from
+the design's ``[bus]``: the two axes and the raw IMU model
+(``twmr.sim.imu.ImuModel``, seeded) whose samples go out as IMU Sample
+injection frames (``twmr.wire.imuframe``). Per period it yields the axes'
+cyclic frames due and one IMU Sample (last: it starts the firmware's step);
+the firmware's CANSimple commands go to the axes, and the plant gets the
+torque the axes apply (``wheel_torques_nm``).
 """
 
 from __future__ import annotations
@@ -29,9 +36,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from twmr.control.designfile import BusConfig
+import numpy as np
+
+from twmr.control.designfile import BusConfig, DesignFile
+from twmr.sim.disturbances import Disturbance
+from twmr.sim.imu import CALIBRATED_ACCEL_OFFSET_MG, ImuModel
+from twmr.sim.plant import Params
+from twmr.sim.sensors import ENC_LSB_RAD, SPEED_LSB_RADPS, RawInput
+from twmr.wire import e2e as e2e
+from twmr.wire import imuframe as imuframe
 from twmr.wire import odrive as odrive
+from twmr.wire import protocol as proto_mod
 from twmr.wire.odrive import AxisError, AxisState, ControlMode, InputMode
+from twmr.wire.transport import Frame
 
 #: ODrive's default heartbeat period.
 HEARTBEAT_PERIOD_S = 0.1
@@ -138,3 +155,72 @@ class SimulatedAxis:
     def wheel_torque_nm(self) -> float:
         """The torque this axis puts on its wheel (the plant's input C_L or C_R)."""
         return self.direction * self.bus.gear_ratio * self.motor_torque_nm
+
+
+class OdriveRig:
+    """The ODrive profile's simulated nodes in the one HIL loop: two axes and the raw IMU (module docstring).
+
+    Parameters
+    ----------
+    df : the design (its ``[bus]``/``[odrive]`` tables; the estimator's IMU mounting height).
+    params : the simulated plant's parameters (the IMU's g and the plant derivative).
+    seed : the IMU model's seed.
+    start_s : simulated time of the first period (negative for a pre-roll before t = 0).
+    """
+
+    def __init__(self, df: DesignFile, params: Params, *, seed: int = 0, start_s: float = 0.0) -> None:
+        from twmr.control import estimator as est  # the design of the estimator says where the IMU sits
+
+        self.bus = df.bus
+        self.axes = (SimulatedAxis(df.bus, "left"), SimulatedAxis(df.bus, "right"))
+        for ax in self.axes:
+            ax.next_encoder_s = ax.next_heartbeat_s = ax.last_feed_s = start_s
+        self.imu = ImuModel(params, df.ts_s, seed, mount_height_m=est.design(df).h_m,
+                            accel_offset_mg=CALIBRATED_ACCEL_OFFSET_MG)  # fmt: skip
+        self.imu_counter = 0
+        #: The firmware's frames the axes take (the host listens to these).
+        self.command_ids = tuple(odrive.frame_id(n, c) for n in (df.bus.left_node_id, df.bus.right_node_id)
+                                 for c in (odrive.SET_AXIS_STATE, odrive.SET_CONTROLLER_MODE,
+                                           odrive.SET_INPUT_TORQUE, odrive.CLEAR_ERRORS))  # fmt: skip
+        self._by_id = {fid: self.axes[i // 4] for i, fid in enumerate(self.command_ids)}
+        self.nodes = (df.bus.left_node_id, df.bus.right_node_id)
+
+    def frames(self, t_s: float, x: tuple[float, ...], raw: RawInput, u_held: tuple[float, float],
+               dist: Disturbance | None) -> list[tuple[int, bytes]]:  # fmt: skip
+        """The period at ``t_s``: each axis' cyclic frames due, then the IMU Sample of state ``x``.
+
+        The wheels' angle and speed relative to the chassis are the sensor model's (``raw``: 4096 counts
+        per wheel turn, 2^-9 rad/s), so both profiles see the same quantised wheels. ``dist`` None: the
+        robot is held still at ``x`` (the pre-roll before the release: no acceleration).
+        """
+        out: list[tuple[int, bytes]] = []
+        left, right = self.axes
+        left.set_wheel(raw.enc_left_raw * ENC_LSB_RAD, raw.speed_left_raw * SPEED_LSB_RADPS)
+        right.set_wheel(raw.enc_right_raw * ENC_LSB_RAD, raw.speed_right_raw * SPEED_LSB_RADPS)
+        out += left.poll(t_s)
+        out += right.poll(t_s)
+        s = self.imu.sample(x, np.zeros(6)) if dist is None else self.imu.sample_in_loop(x, u_held, dist, t_s)
+        c = self.imu_counter
+        self.imu_counter = e2e.next_counter(c)
+        out.append((imuframe.IMU_SAMPLE_ID, imuframe.encode(c, s.gyro_y, s.gyro_z, s.acc_x)))
+        return out
+
+    def reaches_core(self, f: Frame) -> bool:
+        """The firmware port's receive filter on this profile: the robot's ID block and both nodes' IDs."""
+        fid = f.arbitration_id
+        if f.extended or f.remote or fid < 0:
+            return False
+        return fid & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE or fid >> odrive.CMD_ID_BITS in self.nodes
+
+    def on_command(self, fid: int, data: bytes, t_s: float) -> bool:
+        """A firmware frame to an axis; False when ``fid`` is none of the axes' commands."""
+        ax = self._by_id.get(fid)
+        if ax is None:
+            return False
+        ax.on_frame(fid, data, t_s)
+        return True
+
+    def wheel_torques_nm(self) -> tuple[float, float]:
+        """The torque each axis puts on its wheel now (C_L, C_R)."""
+        return self.axes[0].wheel_torque_nm, self.axes[1].wheel_torque_nm
+

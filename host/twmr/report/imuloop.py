@@ -21,7 +21,7 @@ from twmr.control import estimator as est
 from twmr.control.designfile import DesignFile
 from twmr.fixedpoint.formats import fixed_point_design
 from twmr.mirror.twin import TwinController
-from twmr.sim.imu import CALIBRATED_ACCEL_OFFSET_MG, ImuModel, ImuSample
+from twmr.sim.imu import CALIBRATED_ACCEL_OFFSET_MG, PRE_ROLL_S, ImuModel, ImuSample
 from twmr.sim.plant import STATE_NAMES, FloatArray
 from twmr.sim.plant import plant as make_plant
 from twmr.sim.sampled import SampledLoop, SampledResult, iae, simulate_sampled
@@ -39,9 +39,6 @@ class ImuRun:
     estimator_saturations: int
 
 
-#: The estimator runs from boot: the robot is held still at the scenario's x(0) for this long before the
-#: release at t = 0 (as on the bench, where it is enabled from a hand-held or propped-up start).
-PRE_ROLL_S = 2.0
 
 
 def run_with_imu(
@@ -86,13 +83,7 @@ def run_with_imu(
         est_step(imu.sample(loop.x, np.zeros(6)), raw0.speed_left_raw, raw0.speed_right_raw)
     for k in range(n):
         t = loop.t
-        m = dist.matched(t)
-        dx = imu.derivative(loop.x, (u_held[0] + float(m[0]), u_held[1] + float(m[1])))
-        f = dist.unmatched(t)
-        dx[1] += float(f[0])
-        dx[3] += float(f[1])
-        dx[5] += float(f[2])
-        sample = imu.sample(loop.x, dx)
+        sample = imu.sample_in_loop(loop.x, u_held, dist, t)
         raw = loop.sample()
         est_step(sample, raw.speed_left_raw, raw.speed_right_raw)
         raw = raw._replace(pitch_raw=out.pitch_raw, pitch_rate_raw=out.pitch_rate_raw, yaw_rate_raw=out.yaw_rate_raw)

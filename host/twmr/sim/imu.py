@@ -43,9 +43,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from twmr.sim.disturbances import Disturbance
 from twmr.sim.plant import FloatArray, Params, nonlinear_rhs
 
 INT16_MIN, INT16_MAX = -(2**15), 2**15 - 1
+#: The estimator runs from boot: the robot is held still at the scenario's x(0) for this long before the
+#: release at t = 0 (as on the bench, where it is enabled from a hand-held or propped-up start).
+PRE_ROLL_S = 2.0
 #: Accelerometer offset left after the bench's level calibration (docs/stm32.md checklist), 1 sigma.
 CALIBRATED_ACCEL_OFFSET_MG = 1.0
 G0_MPS2 = 9.80665  # the g of "LSB/g" (standard gravity)
@@ -164,6 +168,18 @@ class ImuModel:
     def derivative(self, x: FloatArray | tuple[float, ...], u: tuple[float, float]) -> FloatArray:
         """dx/dt of the nonlinear plant (eq. 3.39) at state ``x`` with wheel torques ``u`` (incl. disturbances)."""
         return nonlinear_rhs(np.asarray(x, dtype=float), np.asarray(u, dtype=float), self.params)
+
+    def sample_in_loop(self, x: FloatArray | tuple[float, ...], u_held: tuple[float, float], dist: Disturbance,
+                       t_s: float) -> ImuSample:  # fmt: skip
+        """One sample at time ``t_s`` of a closed loop: the derivative with the torque held over the period
+        and the scenario's matched (torques) and unmatched (tilt, velocity, yaw-rate equations) disturbances."""
+        m = dist.matched(t_s)
+        dx = self.derivative(x, (u_held[0] + float(m[0]), u_held[1] + float(m[1])))
+        f = dist.unmatched(t_s)
+        dx[1] += float(f[0])
+        dx[3] += float(f[1])
+        dx[5] += float(f[2])
+        return self.sample(x, dx)
 
     def true_values(
         self, x: FloatArray | tuple[float, ...], dx: FloatArray | tuple[float, ...]
