@@ -33,6 +33,7 @@ firmware: setup-python
 	$(MAKE) -C firmware
 	$(MAKE) -C firmware/ports/stm32f4
 	$(TWMR) hil case4-place --build-only   # the pole-placement variant case 4 runs
+	$(TWMR) hil case3-matched --design design/odrive.toml --build-only   # the ODrive bus profile (issue 12)
 
 ## hil: the main job — a lockstep HIL run of $(SCENARIO) over vcan (inside the guest kernel when needed)
 hil: setup firmware

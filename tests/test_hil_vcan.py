@@ -129,3 +129,14 @@ def test_a_run_that_falls_returns_its_result_with_the_instant() -> None:
     res = run_hil("case1-tilt-position", channel=CHANNEL, duration_s=3.0, faults="burst[torque]=10s@0.1s",
                   on_fault="continue")  # fmt: skip
     assert res.fell_t_s is not None and res.steps == round(res.fell_t_s / 0.005)
+
+
+def test_the_odrive_bus_over_vcan_predicts_every_frame_and_balances() -> None:
+    """Issue 12: the real firmware built for design/odrive.toml drives two simulated ODrive axes from the raw
+    IMU model over vcan0, in the one loop; every firmware frame predicted (CANSimple and ours)."""
+    df = load_design("design/odrive.toml")
+    res = run_hil("case3-matched", design=df, channel=CHANNEL, duration_s=2.0, telemetry=True)
+    assert res.mismatches == 0, res.mismatch_examples
+    assert res.steps == 401 and res.fell_t_s is None
+    assert np.abs(res.x[:, 0]).max() <= 0.3 + 1e-9 and abs(res.x[-1, 0]) < 0.05, "no balance on the odrive bus"
+    assert res.final_status["mode"] == 0 and res.final_status["fault"] == 0

@@ -6,7 +6,6 @@ bus_config.h selects BUS_PROFILE_ODRIVE; the model is chosen by the same design'
 
 from __future__ import annotations
 
-import random
 from pathlib import Path
 
 import pytest
@@ -173,42 +172,12 @@ def test_a_stale_encoder_stream_latches_node_stale_after_four_periods(library: P
     assert p.fw.summary()["fault"] == proto_mod.Fault.NODE_STALE == p.model.fault
 
 
-def test_random_traffic_with_faults_agrees_frame_for_frame(library: Path, design: DesignFile) -> None:
+def test_seeded_traffic_with_faults_agrees_frame_for_frame(design: DesignFile) -> None:
     seed = 20261215
-    rng = random.Random(seed)
-    p = Pair(library, design)
-    specials = (NAN, INF, DENORMAL, 0x7F7FFFFF, 0x80000000, 0)
-    requests = (proto_mod.ModeRequest.ENABLE, proto_mod.ModeRequest.DISABLE, proto_mod.ModeRequest.CLEAR_FAULT,
-                proto_mod.ModeRequest.NONE, proto_mod.ModeRequest.IDENTIFY)  # fmt: skip
-    n0 = design.bus.left_node_id
-    for k in range(600):
-        p.clock(k)
-        for side in (0, 1):
-            if rng.random() < 0.9:
-                pos = rng.choice(specials) if rng.random() < 0.05 else odrive.f32_bits(rng.uniform(-50, 50))
-                p.encoder(side, pos, odrive.f32_bits(rng.uniform(-30, 30)))
-        if rng.random() < 0.06:
-            p.heartbeat(rng.randrange(2), error=AxisError.MISSING_INPUT if rng.random() < 0.2 else 0)
-        if rng.random() < 0.03:
-            p.command(rng.choice(requests))
-        if rng.random() < 0.03:  # junk: an unknown command of a node, a short heartbeat, a bad IMU CRC
-            junk = rng.randrange(3)
-            if junk == 0:
-                p.send(odrive.frame_id(n0, 0x17), bytes(8))
-            elif junk == 1:
-                p.send(odrive.frame_id(n0, odrive.HEARTBEAT), bytes(4))
-            else:
-                bad = bytearray(imuframe.encode(p.counters[imuframe.IMU_SAMPLE_ID], 1, 2, 3))
-                bad[0] ^= 0x01
-                p.send(imuframe.IMU_SAMPLE_ID, bytes(bad))
-        gy, gz, ax = (rng.randrange(-32768, 32768) for _ in range(3))
-        p.imu(gy, gz, ax)
-    s = p.fw.summary()
-    assert s["rejects"] == p.model.reject_counts()
-    assert (s["steps"], s["mode"], s["fault"]) == (p.model.steps_done, int(p.model.mode), int(p.model.fault))
-    assert p.model.nodes is not None and p.fw.f32_rejects() == p.model.nodes.f32_rejects
-    assert sum(p.model.reject_counts().values()) > 10, f"seed {seed}: too little was rejected to mean anything"
-    assert p.model.controller_steps > 50, f"seed {seed}"
+    rep = verify.odrive_core_check(design, steps=1500, seed=seed)
+    assert rep["mismatches"] == 0, (seed, rep["examples"])
+    assert int(rep["controller_steps"]) > 300, seed  # type: ignore[call-overload]
+    assert all(v > 5 for v in rep["f32_rejects"].values()), seed  # type: ignore[attr-defined]
 
 
 def test_twmr_sensor_frames_are_wrong_id_on_this_profile(library: Path, design: DesignFile) -> None:

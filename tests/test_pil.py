@@ -111,3 +111,13 @@ def test_missing_cross_compiler_names_the_package(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(ToolMissing, match="install package gcc-arm-none-eabi"):
         pil.check_tools()
+
+
+def test_pil_of_an_odrive_design_runs_its_estimator_on_the_m4_bit_exact_under_budget() -> None:
+    df = load_design("design/odrive.toml")
+    rep = pil.pil(df, vectors=200, scenarios=(), repeat=0, host_count=False)
+    est = rep["estimator"]
+    assert isinstance(est, dict)
+    assert est["records"] > 3000 and est["mismatches"] == 0 and rep["mismatches"] == 0
+    assert 100 < est["instructions_per_step"] < pil.ESTIMATOR_TARGET_INSTRUCTIONS and est["met"]
+    assert "estimator" not in pil.pil(load_design(), vectors=50, scenarios=(), repeat=0, host_count=False)

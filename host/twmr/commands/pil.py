@@ -127,6 +127,11 @@ def _print(report: dict[str, object]) -> None:
         + (f", max {mx:.1f} (+-{res})" if mx is not None else "")
         + f"; target < {ins['target']}: {'met' if ins['met'] else 'NOT MET'}"
     )
+    est = report.get("estimator")
+    if isinstance(est, dict):  # the odrive bus profile: the estimator runs before the controller every step
+        print(f"estimator (odrive profile), case3-matched IMU samples: {est['records']} records, "
+              f"{est['mismatches']} mismatches, {est['instructions_per_step']} instructions per step, "
+              f"{est['code_bytes']} bytes; target < {est['target']}: {'met' if est['met'] else 'NOT MET'}")  # fmt: skip
     host_text = f"{host:.1f} per step" if host is not None else f"n/a ({ins['host_note']})"
     print(f"host (x86-64, gcc -O2, callgrind): {host_text}")
     for ex in report["mismatch_examples"][:5]:  # type: ignore[index]

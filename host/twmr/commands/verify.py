@@ -104,6 +104,11 @@ def run(args: argparse.Namespace) -> int:
                 )
             else:
                 print(f"  {row['scenario']:<22} {row.get('error') or row.get('float_error')}")
+        core = rep.get("odrive_core")
+        if isinstance(core, dict):  # the design's bus profile is odrive
+            print(f"  odrive core (in-process C vs FirmwareModel): {core['frames']} frames over {core['steps']} "
+                  f"periods, {core['controller_steps']} controller steps, {core['mismatches']} mismatches; "
+                  f"float32 rejected {core['f32_rejects']}")  # fmt: skip
         for m in rep["mismatch_examples"]:  # type: ignore[attr-defined]
             print(f"  mismatch {m['source']} #{m['index']} {m['word']}: C {m['c']} twin {m['twin']}", file=sys.stderr)
     worst = rep["accuracy"]["max_iae_total_rel_diff"]  # type: ignore[index]

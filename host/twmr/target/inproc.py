@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from twmr.control.designfile import BusConfig
 from twmr.errors import HilError
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
 from twmr.wire import protocol as proto_mod
@@ -538,3 +539,59 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def odrive_traffic(bus: BusConfig, steps: int, seed: int) -> Iterable[Frame]:
+    """Seeded frames of the ODrive profile for a core/model comparison (``twmr verify`` on such a design).
+
+    Per period: SimClock, each axis' Get_Encoder_Estimates (90 %; 5 % of positions a special float32:
+    NaN, inf, a denormal, the largest finite, -0, 0), Heartbeats every 20 periods (3 % of them with an axis
+    error), HostCommand requests (every 100 periods CLEAR_FAULT then ENABLE; now and then any), junk (an
+    unknown command of a node, a short Heartbeat, an IMU Sample with a bad CRC), then an IMU Sample (mostly
+    small channels, 5 % of them anywhere in the int16 range).
+    """
+    import random
+
+    from twmr.wire import imuframe, odrive
+
+    rng = random.Random(seed)
+    codec = proto_mod.protocol()
+    nodes = (bus.left_node_id, bus.right_node_id)
+    specials = (0x7FC00000, 0x7F800000, 0x00000001, 0x7F7FFFFF, 0x80000000, 0)
+    requests = (1, 2, 3, 0, 4)
+    counters = [0, 0, 0]  # HostCommand, SimClock, IMU Sample
+
+    def nxt(i: int) -> int:
+        c = counters[i]
+        counters[i] = (c + 1) % 15
+        return c
+
+    yield proto_mod.HOST_COMMAND_ID, codec.encode_command(nxt(0), 1)  # ENABLE right away
+    for k in range(steps):
+        yield proto_mod.SIM_CLOCK_ID, codec.encode_clock(nxt(1), k)
+        for node in nodes:
+            if rng.random() < 0.9:
+                pos = rng.choice(specials) if rng.random() < 0.05 else odrive.f32_bits(rng.uniform(-50, 50))
+                vel = odrive.f32_bits(rng.uniform(-30, 30))
+                yield odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES), odrive.encode_encoder_estimates(pos, vel)
+        if k % 20 == 0:  # ODrive's 100 ms heartbeat at Ts = 5 ms, now and then with an axis error
+            for node in nodes:
+                err = odrive.AxisError.MISSING_INPUT if rng.random() < 0.03 else 0
+                yield odrive.frame_id(node, odrive.HEARTBEAT), odrive.encode_heartbeat(err, 8)
+        if k % 100 in (50, 51):  # recover from whatever fault: CLEAR_FAULT, then ENABLE
+            yield proto_mod.HOST_COMMAND_ID, codec.encode_command(nxt(0), 3 if k % 100 == 50 else 1)
+        elif rng.random() < 0.01:
+            yield proto_mod.HOST_COMMAND_ID, codec.encode_command(nxt(0), rng.choice(requests))
+        if rng.random() < 0.03:
+            junk = rng.randrange(3)
+            if junk == 0:
+                yield odrive.frame_id(nodes[0], 0x17), bytes(8)
+            elif junk == 1:
+                yield odrive.frame_id(nodes[0], odrive.HEARTBEAT), bytes(4)
+            else:
+                bad = bytearray(imuframe.encode(counters[2], 1, 2, 3))
+                bad[0] ^= 0x01
+                yield imuframe.IMU_SAMPLE_ID, bytes(bad)
+        span = 32768 if rng.random() < 0.05 else 300  # mostly a robot near upright (RUN lasts), now and then anything
+        gy, gz, ax = (rng.randrange(-span, span) for _ in range(3))
+        yield imuframe.IMU_SAMPLE_ID, imuframe.encode(nxt(2), gy, gz, ax)

@@ -188,6 +188,86 @@ def closed_loop_vectors(fx: FixedPointDesign, name: str) -> tuple[np.ndarray, np
     return vec, res, err
 
 
+#: The attitude estimator's budget on the Cortex-M4 (issue 12).
+ESTIMATOR_TARGET_INSTRUCTIONS = 300
+
+
+def estimator_records(df: DesignFile, scenario_name: str = "case3-matched", seed: int = 0) -> list[list[int]]:
+    """IMU samples along the twin's sampled closed loop of ``scenario_name`` (the ICM-42688-P model, seeded,
+    torque held over each period, the scenario's disturbances) with the sensor model's wheel speeds:
+    ``(gyro x/y/z, acc x/y/z, speed_left, speed_right)`` per record, what est_pil_main.c steps."""
+    from twmr.control import estimator as est
+    from twmr.sim.imu import CALIBRATED_ACCEL_OFFSET_MG, ImuModel
+
+    scen = SCENARIOS[scenario_name]
+    pl = make_plant(df.plant)
+    res = simulate_sampled(pl, scen, TwinController(fixed_point_design(df)), df.ts_s)
+    imu = ImuModel(pl.params, df.ts_s, seed, mount_height_m=est.design(df).h_m,
+                   accel_offset_mg=CALIBRATED_ACCEL_OFFSET_MG)  # fmt: skip
+    recs = []
+    u_held = (0.0, 0.0)
+    for k in range(res.x.shape[0]):
+        s = imu.sample_in_loop(res.x[k], u_held, scen.disturbances, float(res.t[k]))
+        recs.append([*s, int(res.raw[k][5]), int(res.raw[k][6])])
+        u_held = (float(res.u[k][0]), float(res.u[k][1]))
+    return recs
+
+
+def estimator_pil(df: DesignFile, recs: list[list[int]]) -> dict[str, object]:
+    """The ODrive profile's estimator on the emulated Cortex-M4 (firmware/ports/qemu-mps2/est_pil_main.c with
+    the STM32 image's flags and this design's estimator_config.c) against the twin, bit for bit, and its
+    mean instructions per step and code size."""
+    from twmr.control import estimator as est
+    from twmr.sim.imu import ImuSample
+
+    check_tools()
+    cfg_dir = verify.config_dir(df)
+    mk = ("include firmware/ports/stm32f4/arm-flags.mk\n"
+          "p:\n\t@echo $(ARM_CFLAGS)\n\t@echo $(ARM_LDFLAGS)\n\t@echo $(ARM_LIBS)\n")  # fmt: skip
+    flags = subprocess.run(["make", "-s", "-f", "-", "p"], input=mk, text=True, capture_output=True, check=True,
+                           cwd=REPO_ROOT).stdout.splitlines()  # fmt: skip
+    cflags, ldflags, libs = flags[0].split(), flags[1].split(), flags[2].split()
+    srcs = [PORT_DIR / "est_pil_main.c", PORT_DIR / "semihost.c", REPO_ROOT / "firmware/core/estimator.c",
+            cfg_dir / "estimator_config.c"]  # fmt: skip
+    inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(cfg_dir), "-I", str(PORT_DIR)]
+    cfg = est.estimator_config(df)
+    st, out = est.EstState(), est.EstOutput()
+    want = []
+    for r in recs:
+        est.step(cfg, st, ImuSample(*r[:6]), r[6], r[7], out)
+        rp = st.rate_prev & 0xFFFFFFFFFFFFFFFF
+        want.append([*out.words(), st.theta, st.bias, st.bias_z, st.sum_prev, rp & 0xFFFFFFFF, rp >> 32, st.primed,
+                     st.saturation_count, st.saturation_flags])  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="twmr-est-pil-") as tmp:
+        d = Path(tmp)
+        elf = d / "est-pil.elf"
+        cmd = ["arm-none-eabi-gcc", *cflags, *inc, *ldflags, "-T", str(PORT_DIR / "mps2_an386.ld"),
+               *map(str, srcs), *libs, "-o", str(elf)]  # fmt: skip
+        built = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if built.returncode != 0:
+            raise PilError(f"building the estimator PIL image failed: {built.stderr.strip()[-400:]}")
+        obj = d / "estimator.o"
+        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, "-c", str(srcs[2]), "-o", str(obj)], check=True)
+        nm = subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], capture_output=True, text=True,
+                            check=True).stdout  # fmt: skip
+        size = {ln.split()[3]: int(ln.split()[1], 16) for ln in nm.splitlines() if len(ln.split()) == 4}
+        (d / "in.bin").write_bytes((np.array(recs, dtype=np.int64) & 0xFFFFFFFF).astype("<u4").tobytes())
+        res = subprocess.run(_qemu_command(elf, f"{d / 'in.bin'} {d / 'out.bin'}"), capture_output=True, text=True,
+                             timeout=30.0 + _SECONDS_PER_MRECORD * len(recs) / 1e5, check=False)  # fmt: skip
+        if res.returncode != 0:
+            raise PilError(f"QEMU exited {res.returncode} on the estimator image: {res.stderr.strip()[-300:]}")
+        got = np.frombuffer((d / "out.bin").read_bytes(), dtype="<i4").reshape(-1, 12).astype(np.int64)
+    wantarr = np.array(want, dtype=np.int64)
+    wantarr = np.where(wantarr >= 1 << 31, wantarr - (1 << 32), wantarr)
+    mismatches = int(np.count_nonzero(np.any(got != wantarr, axis=1))) if got.shape == wantarr.shape else len(recs)
+    kv = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", res.stdout + res.stderr)}
+    per_tick = kv["calib_instr"] / kv["calib_ticks"]
+    instr = (kv["ticks_step"] - kv["ticks_base"]) * per_tick / kv["records"]
+    return {"records": len(recs), "mismatches": mismatches, "instructions_per_step": round(instr, 1),
+            "target": ESTIMATOR_TARGET_INSTRUCTIONS, "met": bool(instr < ESTIMATOR_TARGET_INSTRUCTIONS),
+            "code_bytes": size.get("est_step", 0)}  # fmt: skip
+
+
 def pil(
     df: DesignFile,
     *,
@@ -256,6 +336,10 @@ def pil(
                 loop_steps += tv.shape[0]
                 host_vectors.append(tv)
         rows.append(row)
+    estimator = None
+    if df.bus.profile == "odrive":  # the profile's estimator runs before the controller every step
+        estimator = estimator_pil(df, estimator_records(df))
+        mismatches += int(estimator["mismatches"])  # type: ignore[call-overload]
     counts = np.concatenate(loop_counts) if loop_counts else None
     mean_loop = loop_total / loop_steps if loop_steps else run.instructions_per_step
     headline_max = float(counts.max()) if counts is not None else None
@@ -287,5 +371,6 @@ def pil(
             "host_x86_64_callgrind": None if host is None else round(host, 1),
             "host_note": host_why or ("callgrind failed" if host is None else "valgrind --tool=callgrind, gcc -O2"),
         },
+        **({"estimator": estimator} if estimator is not None else {}),
         "seconds": round(time.perf_counter() - t0, 2),
     }

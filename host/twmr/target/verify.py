@@ -288,6 +288,39 @@ def scenario_run(fx: FixedPointDesign, name: str) -> tuple[TwinController, dict[
 
 
 # ---------------------------------------------------------------------------------- driver ----
+def odrive_core_check(df: DesignFile, *, steps: int, seed: int) -> dict[str, object]:
+    """ODrive bus profile: the whole core of this design (in-process C: estimator, f32q, CANSimple, modes,
+    controller) against the one oracle (``FirmwareModel``), every output frame and every verdict, over
+    ``twmr.target.inproc.odrive_traffic`` (special float32 values, axis errors, stale axes, junk)."""
+    from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
+    from twmr.target import inproc as inproc
+
+    lib = inproc.build(cfg_dir=config_dir(df), build_dir=BUILD_DIR / f"inproc-{df.sha256()[:16]}")
+    fw = inproc.InProcessFirmware(lib)
+    model = FirmwareModel(fixed_point_design(df))
+    frames = bad = 0
+    examples: list[dict[str, object]] = []
+    if fw.start() != model.on_boot():
+        bad += 1
+    for fid, data in inproc.odrive_traffic(df.bus, steps, seed):
+        frames += 1
+        got, want = fw.send(fid, data), model.on_frame(fid, data)
+        v = model.last
+        verdict = REJECT_CLASSES[v.reject] if v.rejected and v.reject is not None else None
+        if got != want or fw.last_reject != verdict:
+            bad += 1
+            if len(examples) < 10:
+                examples.append({"frame": frames, "id": fid, "data": data.hex(), "c": [(f, d.hex()) for f, d in got],
+                                 "model": [(f, d.hex()) for f, d in want]})  # fmt: skip
+    summary = fw.summary()
+    nodes = model.nodes
+    f32 = fw.f32_rejects()
+    if summary["rejects"] != model.reject_counts() or nodes is None or f32 != nodes.f32_rejects:
+        bad += 1
+    return {"steps": steps, "frames": frames, "mismatches": bad, "examples": examples,
+            "controller_steps": model.controller_steps, "rejects": summary["rejects"], "f32_rejects": f32}  # fmt: skip
+
+
 def verify(
     df: DesignFile,
     *,
@@ -354,6 +387,10 @@ def verify(
             examples += ex + ex_b
             steps += len(twin.trace)
         rows.append(row)
+    odrive_core = None
+    if df.bus.profile == "odrive":
+        odrive_core = odrive_core_check(df, steps=max(2000, min(vectors // 50, 50_000)), seed=seed)
+        mismatches += int(odrive_core["mismatches"])  # type: ignore[call-overload]
     t_end = time.perf_counter()
     torque_lsb = [float(r["max_torque_error_lsb"]) for r in rows if "max_torque_error_lsb" in r]  # type: ignore[arg-type]
     iae_diffs = [float(r["iae_total_rel_diff"]) for r in rows if "iae_total_rel_diff" in r]  # type: ignore[arg-type]
@@ -376,6 +413,7 @@ def verify(
             "max_iae_total_rel_diff": max(iae_diffs, default=None),
             "target_iae_rel_diff": 0.02,
         },
+        **({"odrive_core": odrive_core} if odrive_core is not None else {}),
         "seconds": {
             "generate": t_gen - t0,
             "c_harness": t_c - t_gen,
