@@ -133,9 +133,19 @@ def test_a_run_that_falls_returns_its_result_with_the_instant() -> None:
 
 def test_the_odrive_bus_over_vcan_predicts_every_frame_and_balances() -> None:
     """Issue 12: the real firmware built for design/odrive.toml drives two simulated ODrive axes from the raw
-    IMU model over vcan0, in the one loop; every firmware frame predicted (CANSimple and ours)."""
+    IMU model over vcan0, in the one loop; every firmware frame predicted (CANSimple and ours), under UBSan +
+    ASan."""
+    import subprocess
+
+    from twmr.hil.loop import REPO_ROOT, firmware_for
+
     df = load_design("design/odrive.toml")
-    res = run_hil("case3-matched", design=df, channel=CHANNEL, duration_s=2.0, telemetry=True)
+    asan = firmware_for(df).with_name("twmr-fw-linux-asan")  # the UBSan + ASan build of the same sources
+    if not asan.exists():
+        cfg = next(p for p in (REPO_ROOT / "build" / "verify").glob(f"config-{df.sha256()[:16]}"))
+        subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware"), f"BUILD={asan.parent}", f"CFG={cfg}",
+                        str(asan)], check=True)  # fmt: skip
+    res = run_hil("case3-matched", design=df, channel=CHANNEL, firmware=asan, duration_s=2.0, telemetry=True)
     assert res.mismatches == 0, res.mismatch_examples
     assert res.steps == 401 and res.fell_t_s is None
     assert np.abs(res.x[:, 0]).max() <= 0.3 + 1e-9 and abs(res.x[-1, 0]) < 0.05, "no balance on the odrive bus"
