@@ -15,9 +15,12 @@ import math
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from twmr.errors import CodegenError, UsageError
+
+if TYPE_CHECKING:
+    from twmr.sim.scenarios import Scenario
 
 #: Repository root (host/twmr/designfile.py -> ../../).
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -355,3 +358,8 @@ def load_design(path: Path | str | None = None) -> DesignFile:
     except ValueError:
         src = str(p)
     return parse_design(data, src)
+
+
+def scenario_design(df: DesignFile, scen: Scenario) -> DesignFile:
+    """The design a scenario runs: ``df`` with the scenario's nominal law (case 4: pole placement)."""
+    return df if scen.nominal == df.nominal else df.with_(nominal=scen.nominal)

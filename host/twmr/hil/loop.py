@@ -65,7 +65,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from twmr import __version__
-from twmr.control.designfile import DesignFile, load_design
+from twmr.control.designfile import DesignFile, load_design, scenario_design
 from twmr.errors import HilError, SimulationDiverged, UsageError
 from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
 from twmr.hil.firmware import ExitSummary, Firmware, FirmwareProcess
@@ -192,11 +192,6 @@ class HilResult:
             "per_step_us": {k: v / self.steps * 1e6 for k, v in self.timing_s.items()} if self.steps else {},
             **({"faults": self.faults} if self.faults is not None else {}),
         }
-
-
-def scenario_design(df: DesignFile, scen: Scenario) -> DesignFile:
-    """The design a scenario runs: ``df`` with the scenario's nominal law (case 4: pole placement)."""
-    return df if scen.nominal == df.nominal else df.with_(nominal=scen.nominal)
 
 
 def firmware_for(df: DesignFile) -> Path:

@@ -223,9 +223,8 @@ class KindReport:
 
 def trajectory(steps: int, *, scenario_name: str = "case3-matched") -> list[Any]:
     """Raw sensor samples of the closed loop (the bit-exact twin in the sampled plant), ``steps`` long at most."""
-    from twmr.control.designfile import load_design
+    from twmr.control.designfile import load_design, scenario_design
     from twmr.fixedpoint.formats import fixed_point_design
-    from twmr.hil.loop import scenario_design
     from twmr.mirror.twin import TwinController
     from twmr.sim.plant import plant
     from twmr.sim.sampled import simulate_sampled
@@ -418,9 +417,8 @@ def run_campaign(
     every ``segment_steps`` steps the firmware is killed and booted afresh (which the model follows). With
     ``sanitizer``, every wire stream is replayed through the UBSan + ASan build as well.
     """
-    from twmr.control.designfile import load_design
+    from twmr.control.designfile import load_design, scenario_design
     from twmr.fixedpoint.formats import fixed_point_design
-    from twmr.hil.loop import scenario_design
     from twmr.sim.scenarios import scenario
 
     kinds = list(kinds)
