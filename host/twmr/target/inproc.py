@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from twmr.control.designfile import BusConfig
 from twmr.errors import HilError
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
 from twmr.wire import protocol as proto_mod
@@ -57,12 +58,21 @@ FUZZ_IDS = (0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106, 0x107, 0x108, 0x109
 FUZZ_PROGRAM_MAX = 1 << 20
 
 
-def build(*, quiet: bool = True) -> Path:
-    """Build the shared library and the sanitizer replay executable (``make -C firmware/inproc``)."""
-    r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc")], capture_output=quiet, text=True)
+def build(*, quiet: bool = True, cfg_dir: Path | None = None, build_dir: Path | None = None) -> Path:
+    """Build the shared library and the sanitizer replay executable (``make -C firmware/inproc``).
+
+    ``cfg_dir``: a design's generated constants (``twmr.target.verify.config_dir``; its ``bus_config.h``
+    picks the profile), built under ``build_dir`` (default ``build/``); returns the library's path.
+    """
+    args = ["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc")]
+    if cfg_dir is not None:
+        args.append(f"CFG={cfg_dir.resolve()}")
+    if build_dir is not None:
+        args.append(f"BUILD={build_dir.resolve()}")
+    r = subprocess.run(args, capture_output=quiet, text=True)
     if r.returncode != 0:
         raise HilError(f"building the in-process firmware failed: {(r.stderr or '').strip()[-400:]}")
-    return LIBRARY
+    return LIBRARY if build_dir is None else build_dir.resolve() / "inproc" / LIBRARY.name
 
 
 class InProcessFirmware:
@@ -103,7 +113,12 @@ class InProcessFirmware:
 
     def _out(self, count: int) -> list[Frame]:
         raw = bytes(self._data)
-        return [(int(self._ids[i]), raw[8 * i : 8 * i + 8]) for i in range(count)]
+        out: list[Frame] = []
+        for i in range(count):
+            tagged = int(self._ids[i])
+            dlc = 8 if tagged >> 28 == 0 else (tagged >> 28) - 1  # fw_inproc_copy: a DLC other than 8
+            out.append((tagged & 0x0FFFFFFF, raw[8 * i : 8 * i + dlc]))
+        return out
 
     def start(self) -> list[Frame]:
         """Boot: ``fw_init`` (+ the clock), then the frames a port sends once it can (FwIdentity)."""
@@ -137,6 +152,14 @@ class InProcessFirmware:
             "steps": int(cnt[0]), "mode": int(cnt[1]), "fault": int(cnt[2]), "lost_frames": int(cnt[3]),
             "incomplete_sets": int(cnt[4]), "controller_steps": int(cnt[5]),
         }  # fmt: skip
+
+    def f32_rejects(self) -> dict[str, int]:
+        """ODrive profile: float32 values from the drives rejected per class (``fw_f32_rejects``)."""
+        fn = self._lib.fw_inproc_f32_rejects  # AttributeError on a twmr-profile library
+        cnt = (ctypes.c_uint32 * 4)()
+        fn.argtypes = (ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint32))
+        fn(self._state, cnt)
+        return dict(zip(("nan", "inf", "denormal", "range"), map(int, cnt), strict=True))
 
     def kill(self) -> None:
         """The process dies: its state is gone, no summary (``start`` boots a fresh one)."""
@@ -200,9 +223,8 @@ class KindReport:
 
 def trajectory(steps: int, *, scenario_name: str = "case3-matched") -> list[Any]:
     """Raw sensor samples of the closed loop (the bit-exact twin in the sampled plant), ``steps`` long at most."""
-    from twmr.control.designfile import load_design
+    from twmr.control.designfile import load_design, scenario_design
     from twmr.fixedpoint.formats import fixed_point_design
-    from twmr.hil.loop import scenario_design
     from twmr.mirror.twin import TwinController
     from twmr.sim.plant import plant
     from twmr.sim.sampled import simulate_sampled
@@ -395,9 +417,8 @@ def run_campaign(
     every ``segment_steps`` steps the firmware is killed and booted afresh (which the model follows). With
     ``sanitizer``, every wire stream is replayed through the UBSan + ASan build as well.
     """
-    from twmr.control.designfile import load_design
+    from twmr.control.designfile import load_design, scenario_design
     from twmr.fixedpoint.formats import fixed_point_design
-    from twmr.hil.loop import scenario_design
     from twmr.sim.scenarios import scenario
 
     kinds = list(kinds)
@@ -516,3 +537,59 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def odrive_traffic(bus: BusConfig, steps: int, seed: int) -> Iterable[Frame]:
+    """Seeded frames of the ODrive profile for a core/model comparison (``twmr verify`` on such a design).
+
+    Per period: SimClock, each axis' Get_Encoder_Estimates (90 %; 5 % of positions a special float32:
+    NaN, inf, a denormal, the largest finite, -0, 0), Heartbeats every 20 periods (3 % of them with an axis
+    error), HostCommand requests (every 100 periods CLEAR_FAULT then ENABLE; now and then any), junk (an
+    unknown command of a node, a short Heartbeat, an IMU Sample with a bad CRC), then an IMU Sample (mostly
+    small channels, 5 % of them anywhere in the int16 range).
+    """
+    import random
+
+    from twmr.wire import imuframe, odrive
+
+    rng = random.Random(seed)
+    codec = proto_mod.protocol()
+    nodes = (bus.left_node_id, bus.right_node_id)
+    specials = (0x7FC00000, 0x7F800000, 0x00000001, 0x7F7FFFFF, 0x80000000, 0)
+    requests = (1, 2, 3, 0, 4)
+    counters = [0, 0, 0]  # HostCommand, SimClock, IMU Sample
+
+    def nxt(i: int) -> int:
+        c = counters[i]
+        counters[i] = (c + 1) % 15
+        return c
+
+    yield proto_mod.HOST_COMMAND_ID, codec.encode_command(nxt(0), 1)  # ENABLE right away
+    for k in range(steps):
+        yield proto_mod.SIM_CLOCK_ID, codec.encode_clock(nxt(1), k)
+        for node in nodes:
+            if rng.random() < 0.9:
+                pos = rng.choice(specials) if rng.random() < 0.05 else odrive.f32_bits(rng.uniform(-50, 50))
+                vel = odrive.f32_bits(rng.uniform(-30, 30))
+                yield odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES), odrive.encode_encoder_estimates(pos, vel)
+        if k % 20 == 0:  # ODrive's 100 ms heartbeat at Ts = 5 ms, now and then with an axis error
+            for node in nodes:
+                err = odrive.AxisError.MISSING_INPUT if rng.random() < 0.03 else 0
+                yield odrive.frame_id(node, odrive.HEARTBEAT), odrive.encode_heartbeat(err, 8)
+        if k % 100 in (50, 51):  # recover from whatever fault: CLEAR_FAULT, then ENABLE
+            yield proto_mod.HOST_COMMAND_ID, codec.encode_command(nxt(0), 3 if k % 100 == 50 else 1)
+        elif rng.random() < 0.01:
+            yield proto_mod.HOST_COMMAND_ID, codec.encode_command(nxt(0), rng.choice(requests))
+        if rng.random() < 0.03:
+            junk = rng.randrange(3)
+            if junk == 0:
+                yield odrive.frame_id(nodes[0], 0x17), bytes(8)
+            elif junk == 1:
+                yield odrive.frame_id(nodes[0], odrive.HEARTBEAT), bytes(4)
+            else:
+                bad = bytearray(imuframe.encode(counters[2], 1, 2, 3))
+                bad[0] ^= 0x01
+                yield imuframe.IMU_SAMPLE_ID, bytes(bad)
+        span = 32768 if rng.random() < 0.05 else 300  # mostly a robot near upright (RUN lasts), now and then anything
+        gy, gz, ax = (rng.randrange(-span, span) for _ in range(3))
+        yield imuframe.IMU_SAMPLE_ID, imuframe.encode(nxt(2), gy, gz, ax)
