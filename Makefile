@@ -12,7 +12,7 @@ SCENARIO ?= case3-matched
 OUT ?= out
 GUEST_OUT := build/guest
 
-.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare thesis fuzz faults inproc codegen-check format-check
+.PHONY: setup setup-system setup-python firmware hil test lint test-host test-guest verify pil compare thesis fuzz faults inproc codegen-check format-check mutate mutate-sample
 
 ## setup: system packages (QEMU + guest kernel for vcan, ARM toolchain) and the Python venv
 setup: setup-python setup-system
@@ -41,7 +41,7 @@ hil: setup firmware
 	  --record $(OUT)/hil-$(SCENARIO).mcap
 
 ## test: every suite; CI runs exactly this
-test: setup firmware lint codegen-check test-host verify pil compare thesis fuzz faults inproc test-guest
+test: setup firmware lint codegen-check test-host mutate-sample verify pil compare thesis fuzz faults inproc test-guest
 
 lint: format-check
 	$(VENV)/bin/ruff check host tests bench
@@ -96,3 +96,14 @@ GUEST_PYTEST = bash hil/vm/run-in-guest.sh --rwdir $(GUEST_OUT) --timeout 1500 -
 test-guest:
 	rm -rf $(GUEST_OUT) && mkdir -p $(GUEST_OUT)
 	$(GUEST_PYTEST) || { rc=$$?; if [ $$rc -eq 125 ]; then echo "guest failed to run (125): retrying once"; $(GUEST_PYTEST); else exit $$rc; fi; }
+
+## mutate: the full mutation run of the core (mutmut over the Python core modules, universalmutator over
+## firmware/core), a module at a time, one mutant at a time (MUTATE_JOBS=N for more); writes the score per
+## module to docs/testing.md and the mutant ids to docs/mutants.json. Long: hours on a shared 2-core machine.
+mutate: setup-python
+	$(PY) tools/mutate.py run
+
+# The seeded sample of the mutants (CI, a few minutes): each must still be killed or be on the documented
+# equivalent list of docs/testing.md.
+mutate-sample: setup-python
+	$(PY) tools/mutate.py sample

@@ -1,0 +1,449 @@
+"""Mutation testing of the core: mutmut over the Python core modules, universalmutator over firmware/core.
+
+The per-module test map, the seed and the timeouts live in pyproject.toml [tool.twmr-mutate] (one config);
+the documented equivalent mutants live in docs/testing.md (one line each, between the EQUIVALENT markers),
+and this driver writes the per-module scores into the same page (between the SCORES markers).
+
+    python tools/mutate.py run [--module M ...]   # full run, a module at a time; writes build/mutate/results/*.json
+    python tools/mutate.py report                 # the score table of docs/testing.md from those results
+    python tools/mutate.py sample [--seed N]      # a seeded sample (CI): exit 1 on a survivor not documented
+    python tools/mutate.py check MUTANT_ID ...    # re-test given mutants against today's tests
+
+Each mutant is tested in a staged copy of the tree under build/mutate (never in the work tree, so a guest run
+or an interrupted run never sees a mutant). Python: mutmut's own run (it records which tests call each
+function and runs only those, of the module's mapped test files). C: universalmutator writes the mutant files,
+each is compiled and run against the module's mapped test files (the C-vs-twin and core tests) with -x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import re
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BUILD = ROOT / "build" / "mutate"
+RESULTS = BUILD / "results"
+TESTING_MD = ROOT / "docs" / "testing.md"
+VENV_BIN = Path(sys.executable).parent
+# What a staged tree needs besides the package: the DBC, the C, the rig files, the designs (REPO_ROOT is parents[3]).
+TREE_DIRS = ("firmware", "hil", "design", "tests", "docs", "bench")
+TREE_FILES = ("README.md", "Makefile")
+# The guest-only and special-hardware suites cannot run in a mutant run (no vcan, no guest, no ARM here).
+PYTEST_MARKS = "not vcan and not vm and not arm and not fuzz and not dask"
+EQUIV_RE = re.compile(r"^- `(?P<id>[^`]+)`: (?P<why>.+)$")
+STATUS_KILLED = {"killed", "timeout", "caught by type check", "segfault"}
+
+
+@dataclass(frozen=True)
+class Module:
+    kind: str  # "py" or "c"
+    path: str  # py: relative to host/twmr; c: relative to firmware/core
+    tests: tuple[str, ...]
+
+    @property
+    def name(self) -> str:
+        return self.path.removesuffix(".py").replace("/", ".") if self.kind == "py" else self.path
+
+
+def config() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["twmr-mutate"]
+
+
+def _test_files(patterns: list[str]) -> tuple[str, ...]:
+    """The map's test files; a glob (tests/test_holes_*.py) takes whatever files of that name exist."""
+    out: list[str] = []
+    for pat in patterns:
+        found = sorted(str(p.relative_to(ROOT)) for p in ROOT.glob(pat)) if any(c in pat for c in "*?[") else [pat]
+        out += [f for f in found if f not in out]
+    return tuple(out)
+
+
+def modules() -> list[Module]:
+    cfg = config()
+    return [Module("py", p, _test_files(t)) for p, t in cfg["python"].items()] + [
+        Module("c", p, _test_files(t)) for p, t in cfg["c"].items()
+    ]
+
+
+def equivalents() -> dict[str, str]:
+    """The documented equivalent mutants: id -> the one-line argument (docs/testing.md)."""
+    text = TESTING_MD.read_text()
+    block = text.split("<!-- EQUIVALENT:BEGIN -->", 1)[1].split("<!-- EQUIVALENT:END -->", 1)[0]
+    out = {}
+    for line in block.splitlines():
+        if m := EQUIV_RE.match(line.strip()):
+            out[m["id"]] = m["why"]
+    return out
+
+
+def _stage(dest: Path) -> None:
+    """A copy of the tree with the package under src/ (the layout mutmut imports its mutants from)."""
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
+    shutil.copytree(ROOT / "host" / "twmr", dest / "src" / "twmr", ignore=ignore)
+    for d in TREE_DIRS:
+        shutil.copytree(ROOT / d, dest / d, ignore=ignore)
+    for name in TREE_FILES:
+        shutil.copy2(ROOT / name, dest / name)
+    shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
+
+
+def _pytest_env(stage: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    # The staged package wins over the editable install's host/ path entry.
+    env["PYTHONPATH"] = str(stage / "src")
+    env.pop("TWMR_REQUIRE_MARKERS", None)
+    return env
+
+
+# --- Python: mutmut ---------------------------------------------------------------------------------------------
+
+
+def _mutmut_section(mod: Module) -> str:
+    cfg = config()
+    section = {
+        "source_paths": ["src"],
+        "only_mutate": [f"src/twmr/{mod.path}"],
+        "also_copy": [d for d in (*TREE_DIRS, *TREE_FILES) if d != "tests"],
+        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-m", PYTEST_MARKS],
+        "pytest_add_cli_args_test_selection": list(mod.tests),
+        "timeout_multiplier": float(cfg["timeout_multiplier"]),
+        "use_git_change_detection": False,
+    }
+    lines = ["", "[tool.mutmut]"]
+    for key, value in section.items():
+        lines.append(f"{key} = {json.dumps(value)}".replace("False", "false"))
+    return "\n".join(lines) + "\n"
+
+
+def run_python(mod: Module, jobs: int) -> dict:
+    stage = BUILD / "py" / mod.name
+    _stage(stage)
+    with open(stage / "pyproject.toml", "a") as f:
+        f.write(_mutmut_section(mod))
+    env = dict(os.environ)
+    env.pop("TWMR_REQUIRE_MARKERS", None)
+    t0 = time.monotonic()
+    log = stage / "mutmut.log"
+    with open(log, "w") as out:
+        rc = subprocess.run(
+            [str(VENV_BIN / "mutmut"), "run", "--max-children", str(jobs)],
+            cwd=stage,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            check=False,
+        ).returncode
+    wall = time.monotonic() - t0
+    listing = subprocess.run(
+        [str(VENV_BIN / "mutmut"), "results", "--all", "true"],
+        cwd=stage,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    ).stdout
+    statuses = {}
+    for line in listing.splitlines():
+        key, sep, status = line.strip().rpartition(": ")
+        if sep and "__mutmut_" in key:
+            statuses[key] = status
+    if rc != 0 or not statuses:
+        raise SystemExit(f"mutate: mutmut failed on {mod.name} (exit {rc}); see {log}")
+    # mutmut forks its mutants from a process that imported the module unmutated, so a mutant in code that runs
+    # at import (a CRC table built at load) cannot act there: every survivor is re-tested in a fresh process.
+    cache = {mod.name: stage}
+    for mid, status in statuses.items():
+        if status not in STATUS_KILLED:
+            statuses[mid] = _test_one(mid, cache)
+    wall = time.monotonic() - t0
+    return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "mutants": statuses}
+
+
+def _apply_python(stage: Path, mutant_id: str) -> None:
+    """Write one mutmut mutant into a staged source (mutmut apply, in a generated mutants/ tree)."""
+    subprocess.run([str(VENV_BIN / "mutmut"), "apply", mutant_id], cwd=stage, check=True, capture_output=True)
+
+
+# --- C: universalmutator -------------------------------------------------------------------------------------------
+
+
+def _c_mutants(mod: Module) -> list[Path]:
+    """universalmutator's mutants of one core file, generated once per source text (kept under build/)."""
+    src = ROOT / "firmware" / "core" / mod.path
+    outdir = BUILD / "c-mutants" / mod.path
+    stamp = outdir / "source.c"
+    if not (stamp.exists() and stamp.read_bytes() == src.read_bytes()):
+        shutil.rmtree(outdir, ignore_errors=True)
+        outdir.mkdir(parents=True)
+        subprocess.run(
+            [str(VENV_BIN / "mutate"), str(src), "c", "--noCheck", "--mutantDir", str(outdir)],
+            check=True,
+            capture_output=True,
+        )
+        shutil.copy2(src, stamp)
+    stem = Path(mod.path).stem
+    files = sorted(outdir.glob(f"{stem}.mutant.*.c"), key=lambda p: int(p.name.split(".")[-2]))
+    return files
+
+
+def _compiles(stage: Path, mod: Module) -> bool:
+    """A mutant that the core's own flags reject (-Werror, -Wconversion) is not a mutant a build would ship."""
+    inc = ["-I", str(stage / "firmware" / "core"), "-I", str(stage / "firmware" / "generated")]
+    flags = subprocess.run(
+        ["make", "-s", "-f", str(stage / "firmware" / "sources.mk"), "print-TWMR_WARN"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    src = stage / "firmware" / "core" / mod.path
+    r = subprocess.run(["gcc", *flags, *inc, "-fsyntax-only", str(src)], capture_output=True, check=False)
+    return r.returncode == 0
+
+
+def _run_tests(stage: Path, tests: tuple[str, ...], timeout_s: float) -> str:
+    cmd = [str(VENV_BIN / "python"), "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-m", PYTEST_MARKS, *tests]
+    try:
+        r = subprocess.run(cmd, cwd=stage, env=_pytest_env(stage), capture_output=True, timeout=timeout_s, check=False)
+    except subprocess.TimeoutExpired:
+        return "timeout"
+    return {0: "survived", 1: "killed"}.get(r.returncode, "suspicious")
+
+
+def run_c(mod: Module, only: list[int] | None = None) -> dict:
+    cfg = config()
+    stage = BUILD / "c" / mod.name
+    _stage(stage)
+    target = stage / "firmware" / "core" / mod.path
+    original = target.read_bytes()
+    t0 = time.monotonic()
+    clean = _run_tests(stage, mod.tests, float(cfg["c_timeout_s"]) * 4)
+    if clean != "survived":
+        raise SystemExit(f"mutate: the clean tests of {mod.name} do not pass in the stage ({clean})")
+    statuses = {}
+    mutants = _c_mutants(mod)
+    if only is None:
+        # universalmutator writes hundreds of mutants per file and each costs a build and a test run: the full
+        # run tests a seeded sample of them (c_mutants_per_file), so its score is an estimate from that sample.
+        # Mutants the core's flags reject are skipped (not counted) until that many compiling ones were tested.
+        random.Random(int(cfg["seed"])).shuffle(mutants)
+    wanted = int(cfg["c_mutants_per_file"]) if only is None else len(only)
+    tested = 0
+    for mutant in mutants:
+        n = int(mutant.name.split(".")[-2])
+        if tested >= wanted:
+            break
+        if only is not None and n not in only:
+            continue
+        mid = f"{mod.path}#{n}"
+        target.write_bytes(mutant.read_bytes())
+        try:
+            if _compiles(stage, mod):
+                statuses[mid] = _run_tests(stage, mod.tests, float(cfg["c_timeout_s"]))
+                tested += 1
+        finally:
+            target.write_bytes(original)
+    return {"module": mod.name, "kind": "c", "wall_s": round(time.monotonic() - t0, 1), "mutants": statuses}
+
+
+# --- scores ----------------------------------------------------------------------------------------------------
+
+
+def score(result: dict, equiv: dict[str, str]) -> tuple[int, int, int, list[str]]:
+    """(killed, equivalent, counted, survivors): invalid (non-compiling) mutants are not counted."""
+    killed = equivalent = counted = 0
+    survivors = []
+    for mid, status in result["mutants"].items():
+        if status == "invalid":
+            continue
+        counted += 1
+        if status in STATUS_KILLED:
+            killed += 1
+        elif mid in equiv:
+            equivalent += 1
+        else:
+            survivors.append(mid)
+    return killed, equivalent, counted, survivors
+
+
+def load_results() -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
+
+
+def write_report() -> int:
+    equiv = equivalents()
+    results = load_results()
+    floor = float(config()["floor_percent"])
+    rows = [
+        "| module | mutants | killed | equivalent | survived | score | wall (s) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    below = 0
+    for mod in modules():
+        res = results.get(mod.name)
+        label = f"`{'host/twmr/' if mod.kind == 'py' else 'firmware/core/'}{mod.path}`"
+        if res is None:
+            rows.append(f"| {label} | not run | | | | | |")
+            below += 1
+            continue
+        k, e, n, surv = score(res, equiv)
+        pct = 100.0 * (k + e) / n if n else 0.0
+        below += pct < floor
+        rows.append(f"| {label} | {n} | {k} | {e} | {len(surv)} | {pct:.1f} % | {res['wall_s']} |")
+    text = TESTING_MD.read_text()
+    head, rest = text.split("<!-- SCORES:BEGIN -->", 1)
+    _, tail = rest.split("<!-- SCORES:END -->", 1)
+    TESTING_MD.write_text(head + "<!-- SCORES:BEGIN -->\n" + "\n".join(rows) + "\n<!-- SCORES:END -->" + tail)
+    for name, res in results.items():
+        surv = score(res, equiv)[3]
+        if surv:
+            print(f"{name}: {len(surv)} undocumented survivors: {' '.join(surv)}")
+    return 1 if below else 0
+
+
+# --- sample and check --------------------------------------------------------------------------------------------
+
+
+def _module_of(mutant_id: str) -> Module:
+    for mod in modules():
+        if mod.kind == "c" and mutant_id.startswith(mod.path + "#"):
+            return mod
+        if mod.kind == "py" and mutant_id.startswith("twmr." + mod.name + "."):
+            return mod
+    raise SystemExit(f"mutate: {mutant_id!r} names no mutant of a core module")
+
+
+def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
+    """Re-test one mutant against today's tests: apply it in a staged copy, run the module's mapped tests."""
+    mod = _module_of(mutant_id)
+    cfg = config()
+    if mod.kind == "c":
+        return run_c(mod, only=[int(mutant_id.rsplit("#", 1)[1])])["mutants"].get(mutant_id, "unknown")
+    stage = cache.get(mod.name)
+    if stage is None:
+        stage = BUILD / "check" / mod.name
+        _stage(stage)
+        with open(stage / "pyproject.toml", "a") as f:
+            f.write(_mutmut_section(mod))
+        # mutmut's generation step alone (no test run): writes mutants/ with every mutant of the module.
+        subprocess.run(
+            [
+                str(VENV_BIN / "python"),
+                "-c",
+                "import os, sys; from mutmut.__main__ import copy_src_dir, create_mutants;"
+                "copy_src_dir(); create_mutants(1)",
+            ],
+            cwd=stage,
+            check=True,
+            capture_output=True,
+        )
+        cache[mod.name] = stage
+    src = stage / "src" / "twmr" / mod.path
+    original = (ROOT / "host" / "twmr" / mod.path).read_bytes()
+    try:
+        _apply_python(stage, mutant_id)
+        return _run_tests(stage, mod.tests, float(cfg["py_timeout_s"]))
+    finally:
+        src.write_bytes(original)
+
+
+def sample(seed: int, per_module: int) -> int:
+    """Seeded sample: per module, mutants the full run killed or documented; each must still be killed or listed."""
+    equiv = equivalents()
+    results = load_committed_ids()
+    rng = random.Random(seed)
+    picked = []
+    for mod in modules():
+        ids = sorted(results.get(mod.name, []))
+        picked += rng.sample(ids, min(per_module, len(ids)))
+    cache: dict[str, Path] = {}
+    bad = []
+    t0 = time.monotonic()
+    for mid in picked:
+        status = _test_one(mid, cache)
+        ok = status in STATUS_KILLED or mid in equiv
+        print(f"{'ok  ' if ok else 'FAIL'} {status:10s} {mid}", flush=True)
+        if not ok:
+            bad.append(mid)
+    print(
+        f"mutation sample (seed {seed}): {len(picked)} mutants, {len(bad)} undocumented survivors, "
+        f"{time.monotonic() - t0:.0f} s"
+    )
+    return 1 if bad else 0
+
+
+def load_committed_ids() -> dict[str, list[str]]:
+    """The mutant ids of the last full run, committed with the scores (docs/mutants.json)."""
+    path = ROOT / "docs" / "mutants.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p_run = sub.add_parser("run", help="full mutation run, a module at a time")
+    p_run.add_argument("--module", action="append", help="a module name (e.g. wire.e2e, oismc.c); default all")
+    p_run.add_argument("--jobs", type=int, default=int(os.environ.get("MUTATE_JOBS", "1")))
+    sub.add_parser("report", help="write the score table of docs/testing.md")
+    p_s = sub.add_parser("sample", help="seeded CI sample; exit 1 on an undocumented survivor")
+    p_s.add_argument("--seed", type=int, default=None)
+    p_s.add_argument("--per-module", type=int, default=None)
+    p_c = sub.add_parser("check", help="re-test mutants by id against today's tests")
+    p_c.add_argument("ids", nargs="+")
+    args = ap.parse_args(argv)
+    cfg = config()
+    if args.cmd == "run":
+        known = {m.name: m for m in modules()}
+        names = args.module or list(known)
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            ap.error(f"unknown module {unknown[0]!r}; known: {', '.join(known)}")
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        for name in names:
+            mod = known[name]
+            print(f"mutate: {name} ...", flush=True)
+            res = run_python(mod, args.jobs) if mod.kind == "py" else run_c(mod)
+            (RESULTS / f"{name}.json").write_text(json.dumps(res, indent=1, sort_keys=True))
+            k, e, n, surv = score(res, equivalents())
+            print(
+                f"mutate: {name}: {n} mutants, {k} killed, {e} equivalent, {len(surv)} survived, {res['wall_s']} s",
+                flush=True,
+            )
+        ids = load_committed_ids()
+        for name, res in load_results().items():
+            ids[name] = sorted(m for m, s in res["mutants"].items() if s != "invalid")
+        (ROOT / "docs" / "mutants.json").write_text(json.dumps(ids, indent=0, sort_keys=True) + "\n")
+        return write_report()
+    if args.cmd == "report":
+        return write_report()
+    if args.cmd == "sample":
+        seed = args.seed if args.seed is not None else int(cfg["seed"])
+        return sample(seed, args.per_module or int(cfg["sample_per_module"]))
+    cache: dict[str, Path] = {}
+    worst = 0
+    results = load_results()
+    for mid in args.ids:
+        status = _test_one(mid, cache)
+        print(f"{status:10s} {mid}")
+        worst |= status not in STATUS_KILLED
+        res = results.get(_module_of(mid).name)
+        if res is not None and mid in res["mutants"]:
+            res["mutants"][mid] = status
+            (RESULTS / f"{res['module']}.json").write_text(json.dumps(res, indent=1, sort_keys=True))
+    write_report()
+    return worst
+
+
+if __name__ == "__main__":
+    sys.exit(main())
