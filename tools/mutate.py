@@ -18,6 +18,7 @@ each is compiled and run against the module's mapped test files (the C-vs-twin a
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import random
@@ -164,11 +165,45 @@ def run_python(mod: Module, jobs: int) -> dict:
     # mutmut forks its mutants from a process that imported the module unmutated, so a mutant in code that runs
     # at import (a CRC table built at load) cannot act there: every survivor is re-tested in a fresh process.
     cache = {mod.name: stage}
+    at_import = _called_at_import(ROOT / "host" / "twmr" / mod.path)
     for mid, status in statuses.items():
-        if status not in STATUS_KILLED:
+        if status not in STATUS_KILLED and _function_of(mid) in at_import:
             statuses[mid] = _test_one(mid, cache)
     wall = time.monotonic() - t0
     return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "mutants": statuses}
+
+
+def _called_at_import(path: Path) -> set[str]:
+    """The module's own functions that run at import (module- or class-level calls) or are memoised."""
+    tree = ast.parse(path.read_text())
+    defined = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)}
+    called: set[str] = set()
+
+    def visit(body: list[ast.stmt]) -> None:
+        for stmt in body:
+            if isinstance(stmt, ast.FunctionDef | ast.AsyncFunctionDef):
+                # A memoised function keeps the result the warm (unmutated) process computed.
+                if any("cache" in ast.unparse(d) for d in stmt.decorator_list):
+                    called.add(stmt.name)
+                continue
+            if isinstance(stmt, ast.ClassDef):
+                visit(stmt.body)
+                continue
+            for node in ast.walk(stmt):
+                if isinstance(node, ast.Call):
+                    f = node.func
+                    name = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else None
+                    if name in defined:
+                        called.add(name)
+
+    visit(tree.body)
+    return called
+
+
+def _function_of(mutant_id: str) -> str:
+    """The mutated function's own name: twmr.m.x_f__mutmut_3 -> f, twmr.m.xǁClsǁmeth__mutmut_1 -> meth."""
+    mangled = mutant_id.rpartition(".")[2].partition("__mutmut_")[0]
+    return mangled.rpartition("ǁ")[2] if "ǁ" in mangled else mangled.removeprefix("x_")
 
 
 def _apply_python(stage: Path, mutant_id: str) -> None:
@@ -228,7 +263,9 @@ def run_c(mod: Module, only: list[int] | None = None) -> dict:
     target = stage / "firmware" / "core" / mod.path
     original = target.read_bytes()
     t0 = time.monotonic()
-    clean = _run_tests(stage, mod.tests, float(cfg["c_timeout_s"]) * 4)
+    # The full run first checks the staged tree passes; a re-test of given mutants (the CI sample) relies on
+    # the suite that tests the same tree.
+    clean = _run_tests(stage, mod.tests, float(cfg["c_timeout_s"]) * 4) if only is None else "survived"
     if clean != "survived":
         raise SystemExit(f"mutate: the clean tests of {mod.name} do not pass in the stage ({clean})")
     statuses = {}
