@@ -289,6 +289,8 @@ def run_c(mod: Module, only: list[int] | None = None) -> dict:
             if _compiles(stage, mod):
                 statuses[mid] = _run_tests(stage, mod.tests, float(cfg["c_timeout_s"]))
                 tested += 1
+                if only is None:
+                    print(f"  {mid}: {statuses[mid]}", flush=True)
         finally:
             target.write_bytes(original)
     return {"module": mod.name, "kind": "c", "wall_s": round(time.monotonic() - t0, 1), "mutants": statuses}
@@ -401,8 +403,12 @@ def sample(seed: int, per_module: int) -> int:
     results = load_committed_ids()
     rng = random.Random(seed)
     picked = []
+    missing = [mod.name for mod in modules() if not results.get(mod.name)]
+    if missing:
+        print(f"mutate: no mutants recorded for {', '.join(missing)} in docs/mutants.json (run make mutate)")
+        return 1
     for mod in modules():
-        ids = sorted(results.get(mod.name, []))
+        ids = sorted(results[mod.name])
         picked += rng.sample(ids, min(per_module, len(ids)))
     cache: dict[str, Path] = {}
     bad = []
