@@ -691,6 +691,58 @@ static void test_tilt_limit_latches_fault(void)
     CHECK(torque_of(t).sensor_counter == 1u);
 }
 
+static void test_tilt_limit_latches_fault_on_either_side(void)
+{
+    can_frame_t f;
+    const int16_t pitches[] = {(int16_t)MODE_TILT_LIMIT_RAW, (int16_t)(-MODE_TILT_LIMIT_RAW),
+                               (int16_t)(MODE_TILT_LIMIT_RAW + 1), INT16_MAX};
+    unsigned k;
+    for (k = 0u; k < 4u; k++) {
+        start_running();
+        f = imu(1u, pitches[k], 0, 0);
+        feed(&f);
+        f = wheel(0, 1u, 0, 0);
+        feed(&f);
+        f = wheel(1, 1u, 0, 0);
+        feed(&f);
+        /* |pitch| at the limit runs on; past it, leaning forward or back, the robot has fallen. */
+        if (k < 2u) {
+            CHECK(fw.mode.mode == FW_MODE_RUN);
+        } else {
+            CHECK(fw.mode.mode == FW_MODE_FAULT && fw.mode.fault == FW_FAULT_TILT_LIMIT);
+        }
+    }
+}
+
+static void test_clear_request_outside_fault_changes_nothing(void)
+{
+    start_running();
+    send_command(MODE_REQ_CLEAR_FAULT);
+    CHECK(fw.mode.mode == FW_MODE_RUN);
+    send_command(MODE_REQ_DISABLE);
+    send_command(MODE_REQ_CLEAR_FAULT);
+    CHECK(fw.mode.mode == FW_MODE_IDLE);
+}
+
+static void test_watchdog_counts_from_the_enable_after_a_disable(void)
+{
+    unsigned k;
+    start_running();
+    tick(); /* this period had a step */
+    for (k = 1u; k < MODE_WATCHDOG_PERIODS; k++) {
+        tick(); /* N - 1 empty periods: one short of the fault */
+    }
+    send_command(MODE_REQ_DISABLE);
+    send_command(MODE_REQ_ENABLE); /* no tick in between */
+    CHECK(fw.mode.mode == FW_MODE_RUN);
+    for (k = 1u; k < MODE_WATCHDOG_PERIODS; k++) {
+        tick();
+        CHECK(fw.mode.mode == FW_MODE_RUN);
+    }
+    tick();
+    CHECK(fw.mode.mode == FW_MODE_FAULT && fw.mode.fault == FW_FAULT_WATCHDOG);
+}
+
 static void test_first_fault_keeps_its_code(void)
 {
     fw_out_frames o;
@@ -1029,6 +1081,9 @@ static const test_case TESTS[] = {
     {"sim_clock_is_wrong_id_unless_the_clock_is_can", test_sim_clock_is_wrong_id_unless_the_clock_is_can},
     {"sim_clock_drives_the_watchdog", test_sim_clock_drives_the_watchdog},
     {"sim_clock_runs_every_period_it_reports", test_sim_clock_runs_every_period_it_reports},
+    {"tilt_limit_latches_fault_on_either_side", test_tilt_limit_latches_fault_on_either_side},
+    {"clear_request_outside_fault_changes_nothing", test_clear_request_outside_fault_changes_nothing},
+    {"watchdog_counts_from_the_enable_after_a_disable", test_watchdog_counts_from_the_enable_after_a_disable},
     {"sim_clock_heartbeat_once_per_frame", test_sim_clock_heartbeat_once_per_frame},
     {"sim_clock_must_advance", test_sim_clock_must_advance},
     {"sim_clock_tick_wraps", test_sim_clock_tick_wraps},
