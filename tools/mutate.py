@@ -248,6 +248,8 @@ def _compiles(stage: Path, mod: Module) -> bool:
 
 
 def _run_tests(stage: Path, tests: tuple[str, ...], timeout_s: float) -> str:
+    # With -x the first failure ends the run: the files written against survivors go first.
+    tests = tuple(sorted(tests, key=lambda t: not Path(t).name.startswith(("test_mut_", "test_holes_"))))
     cmd = [str(VENV_BIN / "python"), "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-m", PYTEST_MARKS, *tests]
     try:
         r = subprocess.run(cmd, cwd=stage, env=_pytest_env(stage), capture_output=True, timeout=timeout_s, check=False)
@@ -405,10 +407,10 @@ def sample(seed: int, per_module: int) -> int:
     picked = []
     missing = [mod.name for mod in modules() if not results.get(mod.name)]
     if missing:
+        # Said, not failed: the score table shows these modules as "not run", and make mutate fails on it.
         print(f"mutate: no mutants recorded for {', '.join(missing)} in docs/mutants.json (run make mutate)")
-        return 1
     for mod in modules():
-        ids = sorted(results[mod.name])
+        ids = sorted(results.get(mod.name, []))
         picked += rng.sample(ids, min(per_module, len(ids)))
     cache: dict[str, Path] = {}
     bad = []
