@@ -147,19 +147,7 @@ def run_python(mod: Module, jobs: int) -> dict:
             check=False,
         ).returncode
     wall = time.monotonic() - t0
-    listing = subprocess.run(
-        [str(VENV_BIN / "mutmut"), "results", "--all", "true"],
-        cwd=stage,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=False,
-    ).stdout
-    statuses = {}
-    for line in listing.splitlines():
-        key, sep, status = line.strip().rpartition(": ")
-        if sep and "__mutmut_" in key:
-            statuses[key] = status
+    statuses = _mutmut_statuses(stage)
     if rc != 0 or not statuses:
         raise SystemExit(f"mutate: mutmut failed on {mod.name} (exit {rc}); see {log}")
     # mutmut forks its mutants from a process that imported the module unmutated, so a mutant in code that runs
@@ -171,6 +159,26 @@ def run_python(mod: Module, jobs: int) -> dict:
             statuses[mid] = _test_one(mid, cache)
     wall = time.monotonic() - t0
     return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "mutants": statuses}
+
+
+def _mutmut_statuses(stage: Path) -> dict[str, str]:
+    """mutant id -> mutmut's verdict, from a staged run's mutants/ tree."""
+    listing = subprocess.run(
+        [str(VENV_BIN / "mutmut"), "results", "--all", "true"], cwd=stage, capture_output=True, text=True, check=False
+    ).stdout
+    statuses = {}
+    for line in listing.splitlines():
+        key, sep, status = line.strip().rpartition(": ")
+        if sep and "__mutmut_" in key:
+            statuses[key] = status
+    return statuses
+
+
+def collect_python(mod: Module) -> dict:
+    """The verdicts of an interrupted mutmut run so far (the mutants it had not reached are left out)."""
+    statuses = _mutmut_statuses(BUILD / "py" / mod.name)
+    done = {k: v for k, v in statuses.items() if v != "not checked"}
+    return {"module": mod.name, "kind": "py", "wall_s": None, "mutants": done, "unchecked": len(statuses) - len(done)}
 
 
 def _called_at_import(path: Path) -> set[str]:
@@ -340,8 +348,10 @@ def write_report() -> int:
             continue
         k, e, n, surv = score(res, equiv)
         pct = 100.0 * (k + e) / n if n else 0.0
-        below += pct < floor
-        rows.append(f"| {label} | {n} | {k} | {e} | {len(surv)} | {pct:.1f} % | {res['wall_s']} |")
+        below += pct < floor or bool(res.get("unchecked"))
+        count = f"{n} of {n + res['unchecked']} (run interrupted)" if res.get("unchecked") else str(n)
+        wall = res["wall_s"] if res["wall_s"] is not None else "-"
+        rows.append(f"| {label} | {count} | {k} | {e} | {len(surv)} | {pct:.1f} % | {wall} |")
     text = TESTING_MD.read_text()
     head, rest = text.split("<!-- SCORES:BEGIN -->", 1)
     _, tail = rest.split("<!-- SCORES:END -->", 1)
@@ -434,6 +444,13 @@ def load_committed_ids() -> dict[str, list[str]]:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def _write_ids() -> None:
+    ids = load_committed_ids()
+    for name, res in load_results().items():
+        ids[name] = sorted(m for m, s in res["mutants"].items() if s != "invalid")
+    (ROOT / "docs" / "mutants.json").write_text(json.dumps(ids, indent=0, sort_keys=True) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -444,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
     p_s = sub.add_parser("sample", help="seeded CI sample; exit 1 on an undocumented survivor")
     p_s.add_argument("--seed", type=int, default=None)
     p_s.add_argument("--per-module", type=int, default=None)
+    p_col = sub.add_parser("collect", help="record the verdicts so far of an interrupted Python module run")
+    p_col.add_argument("module")
     p_c = sub.add_parser("check", help="re-test mutants by id against today's tests")
     p_c.add_argument("ids", nargs="+")
     args = ap.parse_args(argv)
@@ -465,12 +484,17 @@ def main(argv: list[str] | None = None) -> int:
                 f"mutate: {name}: {n} mutants, {k} killed, {e} equivalent, {len(surv)} survived, {res['wall_s']} s",
                 flush=True,
             )
-        ids = load_committed_ids()
-        for name, res in load_results().items():
-            ids[name] = sorted(m for m, s in res["mutants"].items() if s != "invalid")
-        (ROOT / "docs" / "mutants.json").write_text(json.dumps(ids, indent=0, sort_keys=True) + "\n")
+        _write_ids()
         return write_report()
     if args.cmd == "report":
+        return write_report()
+    if args.cmd == "collect":
+        mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
+        if mod is None:
+            ap.error(f"unknown Python module {args.module!r}")
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / f"{mod.name}.json").write_text(json.dumps(collect_python(mod), indent=1, sort_keys=True))
+        _write_ids()
         return write_report()
     if args.cmd == "sample":
         seed = args.seed if args.seed is not None else int(cfg["seed"])
