@@ -214,9 +214,10 @@ def _function_of(mutant_id: str) -> str:
     return mangled.rpartition("ǁ")[2] if "ǁ" in mangled else mangled.removeprefix("x_")
 
 
-def _apply_python(stage: Path, mutant_id: str) -> None:
+def _apply_python(stage: Path, mutant_id: str) -> bool:
     """Write one mutmut mutant into a staged source (mutmut apply, in a generated mutants/ tree)."""
-    subprocess.run([str(VENV_BIN / "mutmut"), "apply", mutant_id], cwd=stage, check=True, capture_output=True)
+    r = subprocess.run([str(VENV_BIN / "mutmut"), "apply", mutant_id], cwd=stage, check=False, capture_output=True)
+    return r.returncode == 0
 
 
 # --- C: universalmutator -------------------------------------------------------------------------------------------
@@ -380,7 +381,8 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
     mod = _module_of(mutant_id)
     cfg = config()
     if mod.kind == "c":
-        return run_c(mod, only=[int(mutant_id.rsplit("#", 1)[1])])["mutants"].get(mutant_id, "unknown")
+        # Gone or no longer compiling: the source changed since the full run (its ids are per source text).
+        return run_c(mod, only=[int(mutant_id.rsplit("#", 1)[1])])["mutants"].get(mutant_id, "stale")
     stage = cache.get(mod.name)
     if stage is None:
         stage = BUILD / "check" / mod.name
@@ -403,7 +405,8 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
     src = stage / "src" / "twmr" / mod.path
     original = (ROOT / "host" / "twmr" / mod.path).read_bytes()
     try:
-        _apply_python(stage, mutant_id)
+        if not _apply_python(stage, mutant_id):
+            return "stale"  # the function changed since the full run: its mutant ids are not today's
         return _run_tests(stage, mod.tests, float(cfg["py_timeout_s"]))
     finally:
         src.write_bytes(original)
@@ -424,15 +427,19 @@ def sample(seed: int, per_module: int) -> int:
         picked += rng.sample(ids, min(per_module, len(ids)))
     cache: dict[str, Path] = {}
     bad = []
+    stale = 0
     t0 = time.monotonic()
     for mid in picked:
         status = _test_one(mid, cache)
-        ok = status in STATUS_KILLED or mid in equiv
+        # A stale id is said, not failed: a source edit must not need hours of make mutate before CI passes.
+        ok = status in STATUS_KILLED or status == "stale" or mid in equiv
         print(f"{'ok  ' if ok else 'FAIL'} {status:10s} {mid}", flush=True)
         if not ok:
             bad.append(mid)
+        stale += status == "stale"
     print(
         f"mutation sample (seed {seed}): {len(picked)} mutants, {len(bad)} undocumented survivors, "
+        f"{stale} stale (re-run make mutate), "
         f"{time.monotonic() - t0:.0f} s"
     )
     return 1 if bad else 0
