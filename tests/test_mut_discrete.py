@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
-from twmr.control.discrete import FloatDiscreteController, discrete_design
+from twmr.control.design import EtaBelowBoundWarning, design
+from twmr.control.discrete import FloatDiscreteController, discrete_design, discretise
 from twmr.sim.plant import plant
 
 TS = 0.005
@@ -85,3 +88,46 @@ def test_the_torque_is_saturated_to_the_design_limit() -> None:
     u = FloatDiscreteController(dd).step(np.array([0.5, 5.0, 1.0, 2.0, 0.5, 3.0]))
     assert np.abs(-dd.k @ np.array([0.5, 5.0, 1.0, 2.0, 0.5, 3.0])).max() > 2.0  # the raw law is past the limit
     assert np.abs(u).max() == 2.0
+
+
+def test_discrete_design_defaults_are_the_thesis_switching_parameters() -> None:
+    dd = discrete_design(plant("table-5.1"), TS)
+    c = dd.cont
+    assert (c.eta, c.k_s, c.delta, c.torque_limit_nm, dd.disturbance_estimate) == (0.2, 3.0, 0.005, None, False)
+    assert discrete_design(plant("table-5.1"), TS, eta=0.7).cont.eta == 0.7
+
+
+def test_discrete_design_passes_its_weights_and_poles_to_the_discretisation() -> None:
+    q = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+    r = (0.5, 0.5)
+    dd = discrete_design(plant("table-5.1"), TS, q=q, r=r)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EtaBelowBoundWarning)  # the continuous design's own check
+        ref = discretise(design(plant("table-5.1"), q=q, r=r), TS, q=q, r=r)
+    assert np.allclose(dd.k, ref.k, rtol=1e-12, atol=0.0)
+    assert not np.allclose(dd.k, discrete_design(plant("table-5.1"), TS).k)
+    poles = (-3.0, -4.0, -5.0, -6.0, -7.0, -8.0)
+    placed = discrete_design(plant("table-5.1"), TS, nominal="place", poles=poles)
+    expected = np.sort_complex(np.exp(np.array(poles) * TS).astype(complex))
+    assert np.allclose(np.sort_complex(placed.closed_loop_eigenvalues()), expected, atol=1e-9)
+
+
+def test_sampled_lqr_weights_are_the_cost_integrals_over_one_hold_interval() -> None:
+    # Qd = int_0^Ts Phi(t)' Q Phi(t) dt and Rd = int_0^Ts (Gam(t)' Q Gam(t) + R) dt (Van Loan 1978).
+    from scipy.integrate import quad_vec
+
+    from twmr.control.discrete import sampled_lqr_weights, zoh
+
+    a = np.array([[0.0, 1.0], [-4.0, -0.5]])
+    b = np.array([[0.0], [1.0]])
+    q, r, ts = np.diag([3.0, 1.0]), np.array([[0.2]]), 0.3
+    qd, rd, nd = sampled_lqr_weights(a, b, q, r, ts)
+
+    def integrand(t: float) -> np.ndarray:
+        phi, gam = zoh(a, b, t) if t > 0 else (np.eye(2), np.zeros((2, 1)))
+        return np.concatenate([(phi.T @ q @ phi).ravel(), (gam.T @ q @ gam + r).ravel(), (phi.T @ q @ gam).ravel()])
+
+    ref = quad_vec(integrand, 0.0, ts, epsabs=1e-13)[0]
+    assert np.allclose(qd.ravel(), ref[:4], rtol=1e-9)
+    assert np.allclose(rd.ravel(), ref[4:5], rtol=1e-9)
+    assert np.allclose(nd.ravel(), ref[5:], rtol=1e-9)
