@@ -302,6 +302,16 @@ def run_c(mod: Module, only: list[int] | None = None) -> dict:
                 tested += 1
                 if only is None:
                     print(f"  {mid}: {statuses[mid]}", flush=True)
+                    # Kept as it goes: an interrupted C run still records (and reports) what it tested.
+                    partial = {
+                        "module": mod.name,
+                        "kind": "c",
+                        "wall_s": None,
+                        "mutants": statuses,
+                        "unchecked": wanted - tested,
+                    }
+                    RESULTS.mkdir(parents=True, exist_ok=True)
+                    (RESULTS / f"{mod.name}.json").write_text(json.dumps(partial, indent=1, sort_keys=True))
         finally:
             target.write_bytes(original)
     return {"module": mod.name, "kind": "c", "wall_s": round(time.monotonic() - t0, 1), "mutants": statuses}
@@ -412,7 +422,7 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
         src.write_bytes(original)
 
 
-def sample(seed: int, per_module: int) -> int:
+def sample(seed: int, per_module: int, per_c_module: int) -> int:
     """Seeded sample: per module, mutants the full run killed or documented; each must still be killed or listed."""
     equiv = equivalents()
     results = load_committed_ids()
@@ -424,7 +434,8 @@ def sample(seed: int, per_module: int) -> int:
         print(f"mutate: no mutants recorded for {', '.join(missing)} in docs/mutants.json (run make mutate)")
     for mod in modules():
         ids = sorted(results.get(mod.name, []))
-        picked += rng.sample(ids, min(per_module, len(ids)))
+        want = per_c_module if mod.kind == "c" else per_module  # a C mutant costs a build of the core tests
+        picked += rng.sample(ids, min(want, len(ids)))
     cache: dict[str, Path] = {}
     bad = []
     stale = 0
@@ -505,7 +516,9 @@ def main(argv: list[str] | None = None) -> int:
         return write_report()
     if args.cmd == "sample":
         seed = args.seed if args.seed is not None else int(cfg["seed"])
-        return sample(seed, args.per_module or int(cfg["sample_per_module"]))
+        return sample(
+            seed, args.per_module or int(cfg["sample_per_module"]), args.per_module or int(cfg["c_sample_per_module"])
+        )
     cache: dict[str, Path] = {}
     worst = 0
     results = load_results()
