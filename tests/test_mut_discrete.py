@@ -85,16 +85,19 @@ def test_without_the_sliding_term_the_law_is_the_nominal_one_and_s_reads_zero() 
 
 def test_the_torque_is_saturated_to_the_design_limit() -> None:
     dd = discrete_design(plant("table-5.1"), TS, torque_limit_nm=2.0)
-    u = FloatDiscreteController(dd).step(np.array([0.5, 5.0, 1.0, 2.0, 0.5, 3.0]))
-    assert np.abs(-dd.k @ np.array([0.5, 5.0, 1.0, 2.0, 0.5, 3.0])).max() > 2.0  # the raw law is past the limit
-    assert np.abs(u).max() == 2.0
+    e = np.array([0.5, 5.0, 1.0, 2.0, 0.5, 3.0])
+    assert np.abs(-dd.k @ e).min() > 2.0  # the raw law is past the limit on both wheels
+    for sign in (1.0, -1.0):
+        u = FloatDiscreteController(dd).step(sign * e)
+        assert np.array_equal(np.abs(u), [2.0, 2.0]) and np.array_equal(np.sign(u), np.sign(-dd.k @ (sign * e)))
 
 
 def test_discrete_design_defaults_are_the_thesis_switching_parameters() -> None:
     dd = discrete_design(plant("table-5.1"), TS)
     c = dd.cont
     assert (c.eta, c.k_s, c.delta, c.torque_limit_nm, dd.disturbance_estimate) == (0.2, 3.0, 0.005, None, False)
-    assert discrete_design(plant("table-5.1"), TS, eta=0.7).cont.eta == 0.7
+    given = discrete_design(plant("table-5.1"), TS, eta=0.7, k_s=5.0, delta=0.01, smoothing="tanh").cont
+    assert (given.eta, given.k_s, given.delta, given.smoothing) == (0.7, 5.0, 0.01, "tanh")
 
 
 def test_discrete_design_passes_its_weights_and_poles_to_the_discretisation() -> None:
