@@ -97,6 +97,14 @@ def _stage(dest: Path) -> None:
         shutil.copytree(ROOT / d, dest / d, ignore=ignore)
     for name in TREE_FILES:
         shutil.copy2(ROOT / name, dest / name)
+    # A mutant is judged on behaviour, not on speed: on a loaded machine hypothesis' default 200 ms deadline
+    # fails tests at random, which would count as kills. Tests that set their own deadline keep it.
+    with open(dest / "tests" / "conftest.py", "a") as f:
+        f.write(
+            "\n\nimport hypothesis as _hypothesis  # appended by tools/mutate.py (staged copy only)\n\n"
+            '_hypothesis.settings.register_profile("mutate", deadline=None)\n'
+            '_hypothesis.settings.load_profile("mutate")\n'
+        )
     shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
 
 
