@@ -166,3 +166,9 @@ def test_wrong_length_fails_the_check():
     assert not e2e.check(0x5400, bytes(7))
     with pytest.raises(ValueError, match="8 bytes"):
         e2e.e2e_crc(0x5400, bytes(9))
+
+
+@given(st.binary(min_size=8, max_size=8), st.integers(0, 255))
+def test_the_unrolled_frame_crc_is_the_register_over_bytes_1_to_7(frame: bytes, seed: int):
+    assert e2e.crc8_frame(seed, frame) == e2e.crc8_update(seed, frame[1:])
+    assert e2e.crc8_frame(seed, bytearray(frame)) == e2e.crc8_update(seed, frame[1:])

@@ -109,6 +109,9 @@ class LiveView(Sink):
     def frame(self, rec: _FrameRec) -> None:
         self._put(("f", rec))
 
+    def frames(self, t_s: float | None, records: list[tuple[float, int, bytes, bool]]) -> None:
+        self._put(("F", (t_s, records)))  # a step's frames: one queue entry, split by the publisher
+
     def step(self, rec: _StepRec) -> None:
         self._put(("s", rec))
 
@@ -129,6 +132,11 @@ class LiveView(Sink):
 
     def _publish(self, item: tuple[str, Any]) -> None:
         kind, rec = item
+        if kind == "F":
+            t_sim, records = rec
+            for bus, fid, data, is_rx in records:
+                self._publish(("f", (t_sim, bus, fid, data, is_rx)))
+            return
         if kind == "f":
             t_sim, bus, fid, data, is_rx = rec
             t = bus - self.t0_s if t_sim is None else t_sim

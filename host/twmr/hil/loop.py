@@ -392,6 +392,8 @@ class HilLoop:
     # ------------------------------------------------------------------- the exchange ----
     def _feed(self, wire: list[Frame], expected: list[tuple[float, int, bytes]]) -> None:
         """Wire frames into the oracle (firmware alive); its predictions into ``expected``."""
+        if not wire:
+            return  # (the common case between two receives; alive() is a waitpid)
         rep = self.report
         rx = self.rx_ids
         alive = self.fw is None or self.fw.alive()
@@ -466,7 +468,7 @@ class HilLoop:
             fid, data = f.arbitration_id, f.data
             if fid < 0:
                 continue  # an extended, remote or error frame: not one of ours
-            if self.forged[(fid, data)] > 0:
+            if self.forged and self.forged[(fid, data)] > 0:  # (an empty Counter: no key built, no lookup)
                 self.forged[(fid, data)] -= 1
                 self._host_frame(Frame(fid, data, self.t_now, "masq"))
                 continue
@@ -482,7 +484,10 @@ class HilLoop:
         """A frame the firmware sent (matched or not): counted, then through the inbound faults to the host."""
         if f.arbitration_id == proto_mod.TORQUE_COMMAND_ID and self.report is not None:
             self.report.torque_frames += 1
-            tq = self.codec.decode_torque(f.data) if _crc_ok(self.codec, f) else None
+            try:
+                tq: proto_mod.TorqueFrame | None = self.codec.decode_torque(f.data)
+            except proto_mod.ProtocolError:
+                tq = None
             if tq is not None and max(abs(tq.torque_left_raw), abs(tq.torque_right_raw)) > self.limit_raw:
                 self.report.torque_excursions += 1
         for g in self.bus.inbound(f):
@@ -508,10 +513,14 @@ class HilLoop:
             tq = self.codec.decode_torque(data)
             self.torque_accepted += 1
             self.actuator.take(g.timestamp, tq.torque_left_raw, tq.torque_right_raw)
-        elif fid == proto_mod.FW_STATUS_ID and _crc_ok(self.codec, g):
+        elif fid == proto_mod.FW_STATUS_ID:
             # The monitor reads every status frame whose CRC is right (after a restart the first ones
             # skip the alive counter).
-            self._status(g.timestamp, self.codec.decode_status(data))
+            try:
+                st = self.codec.decode_status(data)
+            except proto_mod.ProtocolError:
+                return
+            self._status(g.timestamp, st)
 
     def _status(self, t: float, st: proto_mod.StatusFrame) -> None:
         self.status = st
@@ -864,10 +873,9 @@ def _recording_hook(rec: Recorder, fx: FixedPointDesign,
 
     def hook(hl: HilLoop, k: int, t_s: float) -> None:
         twin = hl.model.last_torque_raw
-        s_raw = hl.ss[k]
-        rec.step(t_s, [float(v) for v in hl.xs[k]], (twin[0] * TORQUE_LSB_NM, twin[1] * TORQUE_LSB_NM),
-                 (float(hl.us[k][0]), float(hl.us[k][1])), (float(s_raw[0]) * s_scale, float(s_raw[1]) * s_scale),
-                 None, [float(v) for v in hl.refs[k]])  # fmt: skip
+        s1, s2 = hl.ss[k].tolist()  # tolist: one call for a row of Python floats (numpy scalars are dear in the guest)
+        rec.step(t_s, hl.xs[k].tolist(), (twin[0] * TORQUE_LSB_NM, twin[1] * TORQUE_LSB_NM), hl.us[k].tolist(),
+                 (s1 * s_scale, s2 * s_scale), None, hl.refs[k].tolist())  # fmt: skip
         if hl.n_mismatch > seen[0]:
             last = hl.mismatches[-1] if hl.mismatches else None
             detail = f"step {k}: expected {last.expected}, got {last.received}" if last else f"step {k}"

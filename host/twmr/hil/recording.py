@@ -45,7 +45,7 @@ from __future__ import annotations
 import heapq
 import json
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -358,6 +358,9 @@ class Sink:
         """The run starts: ``t0_s`` (wall clock) anchors the simulated timeline."""
 
     def frame(self, rec: _FrameRec) -> None: ...
+    def frames(self, t_s: float | None, records: list[tuple[float, int, bytes, bool]]) -> None:
+        """A batch of ``FrameLog`` records (bus time, ID, data, is_rx), all of the step at simulated ``t_s``."""
+
     def step(self, rec: _StepRec) -> None: ...
     def event(self, t_s: float, kind: str, detail: str) -> None: ...
     def close(self) -> None: ...
@@ -399,8 +402,9 @@ class Recorder:
         self.events: list[tuple[float, str, str]] = []
         self.result: dict[str, str] = {}
         self._t_frame = 0.0  # simulated time of the step in progress
-        self._log: FrameLog | None = None  # frames kept by the run's FrameLog (frame_log without sinks)
+        self._log: FrameLog | None = None  # frames kept by the run's FrameLog (frame_log)
         self._marks: list[int] = []  # len(self._log.records) at each step
+        self._to_sinks = 0  # records of self._log handed to the sinks so far
         self.closed = False
 
     # ------------------------------------------------------------------ hooks ----
@@ -427,11 +431,24 @@ class Recorder:
         """
         rec = (t_s, x, torque_twin, torque_fw, s_twin, s_fw, refs)
         self.steps.append(rec)
-        self._t_frame = t_s + self.ts_s
         if self._log is not None:
             self._marks.append(len(self._log.records))
+            if self.sinks:
+                self._frames_to_sinks()
+        self._t_frame = t_s + self.ts_s
         for s in self.sinks:
             s.step(rec)
+
+    def _frames_to_sinks(self) -> None:
+        """The log's frames since the last call to the sinks, as one batch stamped with the step's time."""
+        assert self._log is not None
+        records = self._log.records
+        n = len(records)
+        if n > self._to_sinks:
+            batch = records[self._to_sinks : n]
+            self._to_sinks = n
+            for s in self.sinks:
+                s.frames(self._t_frame if self.sim_time else None, batch)
 
     def event(self, t_s: float, kind: str, detail: str) -> None:
         """An event at simulated time ``t_s``: ``kind`` is one of EVENT_LEVEL's keys (or any other word)."""
@@ -442,13 +459,12 @@ class Recorder:
     def frame_log(self, channel: str) -> FrameLog:
         """The run's ``FrameLog``, whose frames this recorder records (the one hook for all frames).
 
-        Without live sinks the recorder reads the log's own records at the end (and marks at each
-        ``step`` where its frames end), so a frame costs the loop nothing more than the log does; with
-        a live sink the log also hands each frame to ``frame`` as it comes.
+        The recorder reads the log's own records at the end (and marks at each ``step`` where its
+        frames end), so a frame costs the loop nothing more than the log does; live sinks get the
+        step's new records as one batch at each ``step`` (one call per step, not one per frame).
         """
-        if self.sinks:
-            return _TeeFrameLog(channel, self.frame)
         self._log = FrameLog(channel)
+        self._to_sinks = 0
         return self._log
 
     def all_frames(self) -> list[_FrameRec]:
@@ -469,6 +485,8 @@ class Recorder:
         if self.closed:
             return
         self.closed = True
+        if self._log is not None and self.sinks:
+            self._frames_to_sinks()  # what came after the last step (the DISABLE exchange)
         if error is not None:
             self.event(self._t_frame, "error", f"{type(error).__name__}: {error}")
         if result:
@@ -535,18 +553,6 @@ class Recorder:
 
 def _ns(t_s: float) -> int:
     return max(0, round(t_s * 1e9))
-
-
-class _TeeFrameLog(FrameLog):
-    """A FrameLog that also calls ``tap`` with each frame."""
-
-    def __init__(self, channel: str, tap: Callable[[float, int, bytes, bool], None]) -> None:
-        super().__init__(channel)
-        self.tap = tap
-
-    def add(self, timestamp: float, arbitration_id: int, data: bytes, is_rx: bool) -> None:
-        self.records.append((timestamp, arbitration_id, data, is_rx))
-        self.tap(timestamp, arbitration_id, data, is_rx)
 
 
 # ------------------------------------------------------------------- reading ----

@@ -62,7 +62,7 @@ class _Tx:
     identity: bool = False
 
 
-@dataclass
+@dataclass(frozen=True)
 class Verdict:
     """What ``proto_on_frame`` made of one frame: ``kind`` is rejected/sensor/step/command/clock."""
 
@@ -72,6 +72,18 @@ class Verdict:
     @property
     def rejected(self) -> bool:
         return self.kind == "rejected"
+
+
+# One immutable verdict per outcome: ``check`` runs for every frame on the wire and hands these out
+# instead of building a new object each time (the oracle's per-frame cost in the emulated guest).
+_SENSOR, _STEP, _COMMAND, _CLOCK = Verdict("sensor"), Verdict("step"), Verdict("command"), Verdict("clock")
+_REJECTED = tuple(Verdict("rejected", why) for why in range(len(REJECT_CLASSES)))
+#: ``e2e.check_counter(last, received)`` for every pair of valid counters, looked up instead of called.
+_COUNTER_STATUS = tuple(
+    tuple(e2e.check_counter(last, received) for received in range(e2e.COUNTER_MODULUS))
+    for last in range(e2e.COUNTER_MODULUS)
+)
+_OK = e2e.CounterStatus.OK
 
 
 def _s16(b: bytes, i: int) -> int:
@@ -146,7 +158,7 @@ class FirmwareModel:
     # ------------------------------------------------------------------- proto.c ----
     def _reject(self, why: int) -> Verdict:
         self.rejects[why] += 1
-        return Verdict("rejected", why)
+        return _REJECTED[why]
 
     def check(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> Verdict:
         """``proto_on_frame`` without the fw.c part: the verdict, with the receiver state updated."""
@@ -156,16 +168,19 @@ class FirmwareModel:
         if len(data) != 8:
             return self._reject(WRONG_DLC)
         counter = data[1] & 0xF
-        if counter == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(self._seeds[frame_id], data[1:]):
+        if counter == e2e.COUNTER_INVALID or data[0] != e2e.crc8_frame(self._seeds[frame_id], data):
             return self._reject(BAD_CRC)
         if self.seen[rx]:
-            status = e2e.check_counter(self.last_counter[rx], counter)  # the one rule (proto.c mirrors it)
-            if status is e2e.CounterStatus.REPEATED:
+            # The one rule (e2e.check_counter; proto.c mirrors it), tabulated.
+            status = _COUNTER_STATUS[self.last_counter[rx]][counter]
+            if status is _OK:
+                pass
+            elif status is e2e.CounterStatus.REPEATED:
                 return self._reject(REPEATED)
-            if status is e2e.CounterStatus.WRONGSEQUENCE:
+            elif status is e2e.CounterStatus.WRONGSEQUENCE:
                 self.last_counter[rx] = counter
                 return self._reject(SKIPPED)
-            if status is e2e.CounterStatus.OKSOMELOST:
+            elif status is e2e.CounterStatus.OKSOMELOST:
                 self.lost_frames += e2e.counter_delta(self.last_counter[rx], counter) - 1
         self.seen[rx] = True
         self.last_counter[rx] = counter
@@ -176,17 +191,17 @@ class FirmwareModel:
                 return self._reject(OUT_OF_RANGE)
             self.position_ref_raw, self.heading_ref_raw = pos, head
             self._request = request
-            return Verdict("command")
+            return _COMMAND
         if rx == 4:
             tick = int.from_bytes(data[2:6], "little")
             if not self.clock_seen:
                 self.clock_seen, self.clock_tick, self._ticks = True, tick, 0
-                return Verdict("clock")
+                return _CLOCK
             advance = (tick - self.clock_tick) & 0xFFFFFFFF
             if advance == 0 or advance > CLOCK_MAX_ADVANCE:
                 return self._reject(OUT_OF_RANGE)
             self.clock_tick, self._ticks = tick, advance
-            return Verdict("clock")
+            return _CLOCK
         if self.pending_mask != 0 and counter != self.pending_counter:
             self.incomplete_sets += 1
             self.pending_mask = 0
@@ -209,9 +224,9 @@ class FirmwareModel:
         self.pending_counter = counter
         self.pending_mask |= bit
         if self.pending_mask != SET_COMPLETE_MASK:
-            return Verdict("sensor")
+            return _SENSOR
         self.pending_mask = 0
-        return Verdict("step")
+        return _STEP
 
     # -------------------------------------------------------------------- mode.c ----
     def _fault(self, fault: proto_mod.Fault) -> bool:
@@ -326,8 +341,10 @@ class FirmwareModel:
 
     def on_frame(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> list[Sent]:
         """``fw_on_frame``: the frames the firmware sends in answer to this one (often none)."""
-        tx = _Tx()
         v = self.last = self.check(frame_id, data, extended=extended, remote=remote)
+        if v is _SENSOR or v.kind == "rejected":
+            return []  # nothing to send (what _flush of an empty _Tx returns), without building one
+        tx = _Tx()
         if v.kind == "step":
             self._control_step(self.pending_counter, tx)
             tx.rejects = sum(self.rejects) != self.rejects_reported

@@ -57,6 +57,12 @@ def crc8_update(reg: int, data: bytes | bytearray | memoryview) -> int:
     return reg
 
 
+def crc8_frame(seed: int, frame: bytes | bytearray) -> int:
+    """``crc8_update(seed, frame[1:8])`` unrolled: the CRC of an 8-byte frame's bytes 1..7 (the hot path)."""
+    t = CRC8_TABLE
+    return t[t[t[t[t[t[t[seed ^ frame[1]] ^ frame[2]] ^ frame[3]] ^ frame[4]] ^ frame[5]] ^ frame[6]] ^ frame[7]]
+
+
 def crc8h2f(data: bytes | bytearray | memoryview) -> int:
     """The AUTOSAR ``Crc_CalculateCRC8H2F`` (init 0xFF, final XOR 0xFF); ``b"123456789"`` gives 0xDF."""
     return crc8_update(0xFF, data) ^ 0xFF

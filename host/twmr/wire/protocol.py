@@ -243,7 +243,6 @@ _S_REJECTS = struct.Struct("<BB6B")
 _S_CLOCK = struct.Struct("<BBIH")
 _S_IDENTITY = struct.Struct("<BBBIB")
 _VERSION_RE = re.compile(r"twmr-(\d+)")
-_CRC_TABLE = e2e.CRC8_TABLE
 
 
 def frame_name(arbitration_id: int) -> str:
@@ -255,9 +254,7 @@ def _describe(arbitration_id: int) -> str:
     return f"{frame_name(arbitration_id)} (0x{arbitration_id:03X})"
 
 
-def _crc(seed: int, data: bytes | bytearray) -> int:
-    t = _CRC_TABLE
-    return t[t[t[t[t[t[t[seed ^ data[1]] ^ data[2]] ^ data[3]] ^ data[4]] ^ data[5]] ^ data[6]] ^ data[7]]
+_crc = e2e.crc8_frame
 
 
 def _check_counter(counter: int) -> None:
