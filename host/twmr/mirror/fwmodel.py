@@ -62,7 +62,7 @@ class _Tx:
     identity: bool = False
 
 
-@dataclass(frozen=True)
+@dataclass
 class Verdict:
     """What ``proto_on_frame`` made of one frame: ``kind`` is rejected/sensor/step/command/clock."""
 
@@ -74,9 +74,9 @@ class Verdict:
         return self.kind == "rejected"
 
 
-# One immutable verdict per outcome: ``check`` runs for every frame on the wire and hands these out
-# instead of building a new object each time (the oracle's per-frame cost in the emulated guest).
-_SENSOR, _STEP, _COMMAND, _CLOCK = Verdict("sensor"), Verdict("step"), Verdict("command"), Verdict("clock")
+# One verdict per outcome, shared and never mutated: ``check`` runs for every frame on the wire and hands
+# these out instead of building a new object each time (the oracle's per-frame cost in the emulated guest).
+_COMMAND, _CLOCK = Verdict("command"), Verdict("clock")
 _REJECTED = tuple(Verdict("rejected", why) for why in range(len(REJECT_CLASSES)))
 #: ``e2e.check_counter(last, received)`` for every pair of valid counters, looked up instead of called.
 _COUNTER_STATUS = tuple(
@@ -224,9 +224,9 @@ class FirmwareModel:
         self.pending_counter = counter
         self.pending_mask |= bit
         if self.pending_mask != SET_COMPLETE_MASK:
-            return _SENSOR
+            return Verdict("sensor")
         self.pending_mask = 0
-        return _STEP
+        return Verdict("step")
 
     # -------------------------------------------------------------------- mode.c ----
     def _fault(self, fault: proto_mod.Fault) -> bool:
@@ -342,7 +342,7 @@ class FirmwareModel:
     def on_frame(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> list[Sent]:
         """``fw_on_frame``: the frames the firmware sends in answer to this one (often none)."""
         v = self.last = self.check(frame_id, data, extended=extended, remote=remote)
-        if v is _SENSOR or v.kind == "rejected":
+        if v.kind == "sensor" or v.kind == "rejected":
             return []  # nothing to send (what _flush of an empty _Tx returns), without building one
         tx = _Tx()
         if v.kind == "step":

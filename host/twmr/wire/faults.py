@@ -444,6 +444,7 @@ class FaultBus(can.BusABC):
         self._corrupted_seqs: set[int] = set()
         #: IDs of masq items that this bus receives rather than sends (forged firmware frames).
         self._rx_masq = [i for i, it in enumerate(self.spec.items) if it.kind == "masq"]
+        self._of_id: dict[int, tuple[tuple[int, FaultItem], ...]] = {}  # _items_of's cache
         self._seeds = {fid: e2e.data_id_seed(did) for fid, did in _data_ids().items()}
         self.channel_info = f"faults({self.spec}) on {bus.channel_info}"
         super().__init__(channel=getattr(bus, "channel", "") or "", can_filters=can_filters, **kwargs)
@@ -539,6 +540,16 @@ class FaultBus(can.BusABC):
         times += [t for i, t in self._flood_next.items() if t < self.spec.items[i].end_s]
         return min(times) if times else None
 
+    def _items_of(self, arbitration_id: int) -> tuple[tuple[int, FaultItem], ...]:
+        """(index, item) of the items whose targets hold ``arbitration_id``, in spec order: every rule of
+        ``_submit`` looks at its item's targets first, so it need not see the others (a frame's cost)."""
+        got = self._of_id.get(arbitration_id)
+        if got is None:
+            got = self._of_id[arbitration_id] = tuple(
+                (i, it) for i, it in enumerate(self.spec.items) if arbitration_id in it.targets
+            )
+        return got
+
     def _targeted(self, it: FaultItem, msg: can.Message, now: float) -> bool:
         return msg.arbitration_id in it.targets and not msg.is_extended_id and it.active(now)
 
@@ -547,9 +558,9 @@ class FaultBus(can.BusABC):
         self._seq += 1
         self.stats.submitted += 1
         data = bytes(msg.data)
-        items = self.spec.items
+        items = self._items_of(msg.arbitration_id)
         # 1. losses: bursts, then random drops
-        for i, it in enumerate(items):
+        for i, it in items:
             if it.kind == "burst" and msg.arbitration_id in it.targets and now >= it.start_s:
                 if it.count is not None:
                     left = self._burst_left[i] or 0
@@ -562,13 +573,13 @@ class FaultBus(can.BusABC):
                 return self._drop(msg, seq, data, "drop", {})
         # 2. corruption
         out = data
-        for i, it in enumerate(items):
+        for i, it in items:
             if it.kind == "corrupt" and self._targeted(it, msg, now) and len(out) == 8 and self._rng[i].random() < it.p:
                 out = self._corrupt(it, self._rng[i], msg, seq, out)
         sent = _copy(msg, out) if out != data else _copy(msg)
         # 3. timing: delay, starvation by a flood, reordering
         t_rel = now
-        for i, it in enumerate(items):
+        for i, it in items:
             if it.kind == "delay" and self._targeted(it, msg, now):
                 d = it.delay_s + (self._rng[i].uniform(-it.jitter_s, it.jitter_s) if it.jitter_s > 0 else 0.0)
                 d = max(0.0, d)
@@ -576,7 +587,7 @@ class FaultBus(can.BusABC):
                     t_rel += d
                     self.stats.delayed += 1
                     self._event("delay", msg, seq, data_in=data, detail={"delay_s": d, "due": t_rel})
-        for it in items:
+        for _, it in items:
             if (it.kind == "flood" and it.active(t_rel) and it.flood_id < msg.arbitration_id
                     and msg.arbitration_id in it.targets and it.rate_hz * FRAME_TIME_S >= 1.0):  # fmt: skip
                 # The babbler wins every arbitration: nothing else gets on the bus until it stops. Only
@@ -589,7 +600,7 @@ class FaultBus(can.BusABC):
         if out != data:
             self.stats.corrupted += 1  # frames, not flips: two corrupt items may hit one frame
             self._corrupted_seqs.add(seq)
-        for i, it in enumerate(items):
+        for i, it in items:
             if it.kind == "dup" and self._targeted(it, msg, now) and self._rng[i].random() < it.p:
                 self.stats.duplicated += 1
                 self._event("dup", msg, seq, data_in=out)
@@ -602,7 +613,7 @@ class FaultBus(can.BusABC):
             h.t_s, h.order = max(h.t_s, t_rel), self._order
             heapq.heappush(self._queue, h)
         self._held.clear()
-        for i, it in enumerate(items):
+        for i, it in items:
             if it.kind == "reorder" and self._targeted(it, msg, now) and self._rng[i].random() < it.p:
                 self._queue.remove(q)
                 heapq.heapify(self._queue)
@@ -681,7 +692,8 @@ class FaultBus(can.BusABC):
             self._flood_next[i] = nxt
 
     def _pump(self, t_s: float, *, inclusive: bool) -> None:
-        self._flood_until(t_s, inclusive)
+        if self._flood_next:
+            self._flood_until(t_s, inclusive)
         q = self._queue
         while q and (q[0].t_s <= t_s if inclusive else q[0].t_s < t_s):
             item = heapq.heappop(q)
@@ -724,7 +736,7 @@ class FaultBus(can.BusABC):
         if seed is None or msg.is_extended_id or len(data) != 8:
             return False
         c = data[1] & 0xF
-        if c == e2e.COUNTER_INVALID or data[0] != e2e.crc8_update(seed, data[1:]):
+        if c == e2e.COUNTER_INVALID or data[0] != e2e.crc8_frame(seed, data):
             return False
         return e2e.check_counter(self._ref.get(msg.arbitration_id), c).accepted
 
@@ -735,7 +747,7 @@ class FaultBus(can.BusABC):
         if seed is None or msg.is_extended_id or len(data) != 8:
             return
         c = data[1] & 0xF
-        if c != e2e.COUNTER_INVALID and data[0] == e2e.crc8_update(seed, data[1:]):
+        if c != e2e.COUNTER_INVALID and data[0] == e2e.crc8_frame(seed, data):
             self._ref[msg.arbitration_id] = c
 
 
