@@ -27,6 +27,7 @@ from twmr.hil.recording import (
     TOPIC_MODE,
     TOPIC_STATE,
     Recorder,
+    Sink,
     all_schemas,
     convert,
     info,
@@ -188,6 +189,31 @@ def _values(node: object) -> list[str]:
 
 
 # ------------------------------------------------------------------------ live view ----
+class _Collect(Sink):
+    """A live sink that keeps what it is handed."""
+
+    def __init__(self) -> None:
+        self.batches: list[tuple[float | None, list[tuple[float, int, bytes, bool]]]] = []
+        self.steps = 0
+
+    def frames(self, t_s: float | None, records: list[tuple[float, int, bytes, bool]]) -> None:
+        self.batches.append((t_s, list(records)))
+
+    def step(self, rec: object) -> None:
+        self.steps += 1
+
+
+def test_a_live_sink_gets_every_frame_once_in_one_batch_per_step_stamped_like_the_file() -> None:
+    sink = _Collect()
+    rec = Recorder(None, META, sinks=[sink])
+    synthetic_run(rec, steps=30, fault_at=10)
+    rec.close()
+    live = [(t, *r) for t, batch in sink.batches for r in batch]
+    assert live == rec.all_frames()  # every frame, in order, with the simulated time the MCAP gives it
+    assert len(sink.batches) == 30 + 1 and sink.steps == 30  # one per step, plus what came after the last step
+    assert [t for t, _ in sink.batches[:3]] == [0.0, TS_S, 2 * TS_S]
+
+
 def test_a_full_live_queue_drops_records_instead_of_blocking() -> None:
     lv = LiveView(0, queue_size=10, period_s=3600, announce=False)  # the publisher never drains during the test
     try:
