@@ -29,7 +29,8 @@ def test_the_odrive_profile_counts_cansimple_the_imu_sample_and_the_firmwares_ow
     assert "TorqueCommand" not in names and "Imu, WheelLeft, WheelRight" not in names
     # 9.2 stuffed 8-byte frames (135 bit times each) in 5 ms at 1 Mbit/s: 24.8 %, more than CANSimple alone
     assert busload.bus_load(ODRIVE) == pytest.approx(9.2 * 135 / 5000)
-    assert busload.bus_load(ODRIVE) > odrive.bus_load(ODRIVE)
+    cansimple_only = sum(odrive.frames_per_step(ODRIVE).values()) * 135 / 5000
+    assert busload.bus_load(ODRIVE) > cansimple_only
     assert busload.bus_load(ODRIVE, 500_000) == pytest.approx(2 * busload.bus_load(ODRIVE))
 
 

@@ -68,7 +68,7 @@ PAIRS: dict[str, int] = {
     "EST_THETA_FRAC": est.THETA_FRAC,
     "EST_BIAS_FRAC": est.BIAS_FRAC,
     "EST_PITCH_FRAC": PITCH_FRAC,
-    "EST_SIXTH_Q32": est.SIXTH_Q32,
+    "EST_THIRD_Q32": est.THIRD_Q32,
     **{f"EST_FLAG_{n}": getattr(est, f"FLAG_{n}") for n in ("THETA", "S", "BIAS", "PITCH", "RATE", "YAW", "BIAS_Z")},
     # oismc.h vs the twin and the format proposal
     "OISMC_PHI_FRAC_BITS": formats.PHI_FRAC,
@@ -87,6 +87,7 @@ PAIRS: dict[str, int] = {
     # proto.h / fw.h vs the host's protocol
     "CAN_FRAME_DATA_MAX": proto_mod.FRAME_LEN,
     "FW_MAX_OUT_FRAMES": len(FW_IDS),
+    "FW_MAX_OUT_FRAMES_TWMR": len(FW_IDS),
     # the generated frame and E2E headers vs the host's protocol
     **{f"TWMR_{re.sub(r'(?<!^)(?=[A-Z])', '_', n).upper()}_FRAME_ID": m.frame_id for n, m in PROTO.messages.items()},
     "TWMR_E2E_COUNTER_MODULUS": e2e.COUNTER_MODULUS,
@@ -126,7 +127,9 @@ def test_every_macro_of_the_paired_headers_is_compared_or_read() -> None:
         text = (CORE / h).read_text()
         names |= set(re.findall(r"^#define[ \t]+([A-Z][A-Z0-9_]+)(?:\([a-z]\))?[ \t]+\S", text, re.MULTILINE))
     covered = {re.sub(r"\(\d+\)$", "", n) for n in PAIRS} | set(fwconst.SOURCES.values())
-    not_shared = {"F32Q_INLINE", "CAN_FRAME_FLAG_EXT", "CAN_FRAME_FLAG_RTR"}  # C-only (no Python twin)
+    # C-only (no Python twin): inline/flag helpers, the ODrive profile's output buffer size and axis count
+    # (the model's lists grow as needed; test_odrive_core compares every frame the C core emits).
+    not_shared = {"F32Q_INLINE", "CAN_FRAME_FLAG_EXT", "CAN_FRAME_FLAG_RTR", "FW_MAX_OUT_FRAMES_ODRIVE", "FW_AXES"}
     assert names - covered - not_shared == set()
 
 
@@ -156,6 +159,7 @@ def test_the_tilt_limit_is_the_simulators_fall_angle_in_pitch_lsbs() -> None:
 
 def test_the_heartbeat_is_100_ms_and_the_bus_budget_counts_it() -> None:
     ticks = fwconst.HEARTBEAT_TICKS
+    assert ticks == proto_mod.HEARTBEAT_TICKS  # the wire layer's copy (it sits below fwconst)
     assert ticks == _doc_int(r"every (\d+) ticks \(100 ms\)")
     assert ticks * TS_S == pytest.approx(0.100, abs=1e-12)
     # The worst-case bus load: 4 host frames, 4 firmware frames, and the heartbeat's FwStatus + FwRejects.

@@ -14,6 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from twmr.errors import ProtocolError
+from twmr.wire import busload as busload
 from twmr.wire import odrive as odrive
 
 U32 = st.integers(min_value=0, max_value=2**32 - 1)
@@ -169,5 +170,4 @@ def test_bus_load_of_the_odrive_profile_counts_worst_case_frames() -> None:
     assert frames == pytest.approx(
         {"Set_Input_Torque": 2.0, "Get_Encoder_Estimates": 2.0, "Heartbeat": 0.1, "Imu": 1.0}
     )
-    assert odrive.bus_load(df) == pytest.approx(5.1 * 135 / 5000)  # 13.8 % at 1 Mbit/s
-    assert odrive.bus_load(df, imu_frame=False) == pytest.approx(4.1 * 135 / 5000)
+    assert busload.bus_load(df) == pytest.approx(9.2 * 135 / 5000)  # with the firmware's own frames

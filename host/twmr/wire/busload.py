@@ -39,10 +39,6 @@ class Stream(NamedTuple):
     per_step: float
 
 
-#: The firmware's heartbeat (FwStatus + FwRejects) comes every 20 control periods (fw.h FW_HEARTBEAT_TICKS).
-_HEARTBEAT_TICKS = 20
-
-
 def _twmr_streams() -> list[Stream]:
     """The twmr profile's frames per period (their sum is ``protocol.FRAMES_PER_STEP_WORST``)."""
     n = protocol.FRAME_LEN
@@ -51,7 +47,7 @@ def _twmr_streams() -> list[Stream]:
         Stream("HostCommand", "host", n, 1.0),
         Stream("TorqueCommand", "firmware", n, 1.0),
         Stream("FwStatus, FwTelemetry, FwRejects", "firmware", n, 3.0),
-        Stream("FwStatus + FwRejects (heartbeat)", "firmware", n, 2.0 / _HEARTBEAT_TICKS),
+        Stream("FwStatus + FwRejects (heartbeat)", "firmware", n, 2.0 / protocol.HEARTBEAT_TICKS),
     ]
 
 

@@ -333,14 +333,6 @@ def frames_per_step(df: DesignFile, *, imu_frame: bool = True) -> dict[str, floa
     return out
 
 
-def bus_load(df: DesignFile, *, imu_frame: bool = True) -> float:
-    """Fraction of the bus at ``[bus] bitrate_bps`` (worst-case stuffing, ``protocol.worst_case_frame_bits``)."""
-    from twmr.wire.protocol import worst_case_frame_bits
-
-    frames = sum(frames_per_step(df, imu_frame=imu_frame).values())
-    return frames * worst_case_frame_bits(8) / (df.bus.bitrate_bps * df.ts_s)
-
-
 # ------------------------------------------------------ the firmware's conversions (twin side) ----
 def torque_frames(bus: BusConfig, torque_left_raw: int, torque_right_raw: int) -> list[tuple[int, bytes]]:
     """The two Set_Input_Torque frames the firmware sends for the controller's ``torque_raw`` (left, right).

@@ -634,8 +634,11 @@ def protocol(path: Path = DBC_PATH) -> TwmrProtocol:
 # ---------------------------------------------------------------------- bus load ----
 #: Frames on the bus per control step, worst case (docs/protocol.md, "Bus load"): 3 sensor frames and a
 #: HostCommand from the host; TorqueCommand, FwStatus, FwTelemetry and a FwRejects from the firmware; plus the
-#: heartbeat's FwStatus + FwRejects every 20 ticks.
-FRAMES_PER_STEP_WORST = 3 + 1 + 3 + 1 + 2 / 20
+#: heartbeat's FwStatus + FwRejects every HEARTBEAT_TICKS ticks.
+#: fw.h FW_HEARTBEAT_TICKS: the firmware's FwStatus + FwRejects heartbeat period in control ticks (the wire
+#: layer sits below twmr.mirror.fwconst, which reads the header; tests/test_holes_constants.py pins both).
+HEARTBEAT_TICKS = 20
+FRAMES_PER_STEP_WORST = 3 + 1 + 3 + 1 + 2 / HEARTBEAT_TICKS
 
 
 def worst_case_frame_bits(data_bytes: int = FRAME_LEN, *, extended: bool = False) -> int:
