@@ -37,6 +37,7 @@ def test_the_odrive_example_parses_and_hashes_differently() -> None:
     [
         ({"bus": {"profile": "canopen"}}, "bus.profile must be one of twmr, odrive"),
         ({"bus": {"left_node_id": 64}}, "bus.left_node_id must be a CANSimple node ID 0..63"),
+        ({"bus": {"right_node_id": 8}}, "bus.right_node_id = 8 takes CAN IDs 0x100-0x11F"),
         ({"bus": {"right_node_id": True}}, "bus.right_node_id must be a CANSimple node ID"),
         ({"bus": {"left_node_id": 1}}, "both 1"),
         ({"bus": {"bitrate_bps": 800_000}}, "bus.bitrate_bps must be one of"),

@@ -171,3 +171,15 @@ def test_bus_load_of_the_odrive_profile_counts_worst_case_frames() -> None:
         {"Set_Input_Torque": 2.0, "Get_Encoder_Estimates": 2.0, "Heartbeat": 0.1, "Imu": 1.0}
     )
     assert busload.bus_load(df) == pytest.approx(9.2 * 135 / 5000)  # with the firmware's own frames
+
+
+def test_only_the_refused_node_ids_block_holds_our_own_frames() -> None:
+    from twmr.control.designfile import REPO_ROOT, TWMR_ID_BLOCK_NODE
+
+    ours = {
+        m.frame_id
+        for f in ("twmr.dbc", "imu.dbc")
+        for m in cantools.database.load_file(REPO_ROOT / "firmware/can" / f).messages
+    }
+    clash = {n for n in range(64) if any(odrive.frame_id(n, c) in ours for c in range(32))}
+    assert clash == {TWMR_ID_BLOCK_NODE}

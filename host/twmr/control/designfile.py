@@ -286,6 +286,11 @@ def parse_design(data: dict[str, Any], source: str = "<dict>") -> DesignFile:
     return d
 
 
+#: The CANSimple node whose 32-ID block (node << 5 | cmd) holds our own frames' IDs 0x100-0x10A
+#: (tests/test_odrive.py checks this against the DBCs).
+TWMR_ID_BLOCK_NODE = 8
+
+
 def _parse_bus(kw: dict[str, Any], source: str) -> BusConfig:
     """Validate the ``[bus]`` / ``[odrive]`` keys (CodegenError naming the key)."""
     if "profile" in kw and kw["profile"] not in BUS_PROFILES:
@@ -308,6 +313,12 @@ def _parse_bus(kw: dict[str, Any], source: str) -> BusConfig:
             if v <= 0:
                 raise CodegenError(f"{source}: {name} must be positive, got {v:g}")
             kw[name] = v
+    for name in ("left_node_id", "right_node_id"):
+        if kw.get(name) == TWMR_ID_BLOCK_NODE:
+            raise CodegenError(
+                f"{source}: bus.{name} = {TWMR_ID_BLOCK_NODE} takes CAN IDs 0x100-0x11F, where our own frames "
+                "live (twmr.dbc, imu.dbc): pick another node ID"
+            )
     bus = BusConfig(**kw)
     if bus.left_node_id == bus.right_node_id:
         raise CodegenError(f"{source}: bus.left_node_id and bus.right_node_id are both {bus.left_node_id}")
