@@ -219,6 +219,7 @@ static void fw_control_step(fw_state *st_p, const oismc_input *in_p, uint8_t set
  * most once, like a single fw_on_tick. */
 static void fw_tick_into(fw_state *st_p, fw_pending_tx *tx_p)
 {
+    proto_on_period(&st_p->proto); /* the sensor values' age (freshness) by the firmware's own clock */
     if (mode_on_tick(&st_p->mode) == MODE_TR_FAULTED) {
         fw_zero_torque(st_p, tx_p);
         tx_p->status = true;

@@ -60,6 +60,12 @@ void proto_init(proto_state *st_p)
     st_p->lost_frames = 0u;
     st_p->pending_mask = 0u;
     st_p->pending_counter = 0u;
+    st_p->fresh_mask = 0u;
+    for (i = 0u; i < 3u; i++) {
+        st_p->fresh_counter[i] = 0u;
+        st_p->fresh_age[i] = 0u;
+    }
+    st_p->stale_sets = 0u;
     st_p->pending.pitch_raw = 0;
     st_p->pending.pitch_rate_raw = 0;
     st_p->pending.yaw_rate_raw = 0;
@@ -210,6 +216,55 @@ static bool proto_take_wheel_right(proto_state *st_p, const uint8_t *data_p)
     return true;
 }
 
+/* Index 0..2 of a pending_mask bit (0x01, 0x02, 0x04). */
+static unsigned proto_slot(uint8_t bit)
+{
+    return bit == 0x01u ? 0u : (bit == 0x02u ? 1u : 2u);
+}
+
+static void proto_store_fresh(proto_state *st_p, uint8_t bit, uint8_t counter)
+{
+    unsigned i = proto_slot(bit);
+    st_p->fresh_mask = (uint8_t)(st_p->fresh_mask | bit);
+    st_p->fresh_counter[i] = counter;
+    st_p->fresh_age[i] = 0u;
+}
+
+void proto_on_period(proto_state *st_p)
+{
+    unsigned i;
+    for (i = 0u; i < 3u; i++) {
+        if (st_p->fresh_age[i] < UINT8_MAX) {
+            st_p->fresh_age[i]++;
+        }
+    }
+}
+
+/* The closing frame of set `counter` arrived without every message of the set: the missing ones
+ * may be filled with their last values (already in .pending) if each is fresh enough. Both ages
+ * are needed: the counter alone wraps after 15 sets, the clock alone stands still while the
+ * lockstep simulator's clock is lost. A set poisoned by an out-of-range frame never completes. */
+static bool proto_complete_with_fresh(const proto_state *st_p, uint8_t counter)
+{
+    uint8_t bit;
+    if ((st_p->pending_mask & PROTO_SET_POISONED) != 0u) {
+        return false;
+    }
+    for (bit = 0x01u; bit < 0x08u; bit = (uint8_t)(bit << 1u)) {
+        unsigned i = proto_slot(bit);
+        uint8_t age;
+        if ((st_p->pending_mask & bit) != 0u) {
+            continue;
+        }
+        age = proto_counter_delta(st_p->fresh_counter[i], counter);
+        if ((st_p->fresh_mask & bit) == 0u || age == 0u || age > PROTO_SIGNAL_MAX_AGE
+            || st_p->fresh_age[i] > PROTO_SIGNAL_MAX_AGE) {
+            return false;
+        }
+    }
+    return true;
+}
+
 proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_input *in_p)
 {
     proto_rx_t rx;
@@ -288,15 +343,21 @@ proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_
     }
     if (!in_range) {
         /* The set of this counter can no longer complete (0x87 != 0x07); the
-         * next set's first frame counts it as incomplete. */
+         * next set's first frame counts it as incomplete. The message's older
+         * value is not fresher than this bad one: it completes no set either. */
+        st_p->fresh_mask = (uint8_t)(st_p->fresh_mask & ~bit);
         st_p->pending_counter = counter;
         st_p->pending_mask = (uint8_t)(st_p->pending_mask | PROTO_SET_POISONED);
         return proto_reject(st_p, PROTO_REJ_OUT_OF_RANGE);
     }
     st_p->pending_counter = counter;
     st_p->pending_mask = (uint8_t)(st_p->pending_mask | bit);
+    proto_store_fresh(st_p, bit, counter);
     if (st_p->pending_mask != PROTO_SET_COMPLETE) {
-        return proto_event_of(PROTO_EV_SENSOR);
+        if (rx != PROTO_RX_WHEEL_RIGHT || !proto_complete_with_fresh(st_p, counter)) {
+            return proto_event_of(PROTO_EV_SENSOR);
+        }
+        st_p->stale_sets++;
     }
     st_p->pending_mask = 0u;
     *in_p = st_p->pending;

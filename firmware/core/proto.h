@@ -80,6 +80,14 @@ typedef struct {
 
 #define PROTO_SET_COMPLETE (0x07u) /* pending_mask with Imu, WheelLeft and WheelRight in */
 
+/* Per-message freshness (docs/faults.md, "Per-message freshness"): when the set's closing frame
+ * (WheelRight: the last of a set in ID order, so in the order the sender and CAN arbitration put it
+ * on the wire) arrives and Imu or WheelLeft of that set is missing, the set completes with that
+ * message's last valid value if it is at most this many periods old, by the sender's alive counter
+ * (exactly that many sets earlier, at most) and by the firmware's own clock (proto_on_period calls
+ * since it arrived). 0 is the strict rule (three frames of one counter). */
+#define PROTO_SIGNAL_MAX_AGE (1u)
+
 typedef struct {
     bool seen[PROTO_RX_MESSAGES];            /* a counter was accepted before */
     uint8_t last_counter[PROTO_RX_MESSAGES]; /* the reference of the counter check */
@@ -89,6 +97,10 @@ typedef struct {
     uint8_t pending_mask;                    /* bit 0 Imu, 1 WheelLeft, 2 WheelRight */
     uint8_t pending_counter;                 /* alive counter of the set being assembled */
     oismc_input pending;                     /* sensor fields of that set */
+    uint8_t fresh_mask;                      /* pending_mask bits whose message's last value may complete a set */
+    uint8_t fresh_counter[3];                /* alive counter of that value: Imu, WheelLeft, WheelRight */
+    uint8_t fresh_age[3];                    /* periods since it arrived (saturating) */
+    uint32_t stale_sets;                     /* sets completed with an older value (PROTO_SIGNAL_MAX_AGE) */
     int32_t position_ref_raw;                /* latched from the last valid HostCommand */
     int16_t heading_ref_raw;
     bool accept_clock;   /* consume SimClock frames (else they are wrong ID) */
@@ -103,6 +115,8 @@ void proto_init(proto_state *st_p);
  * (sensors of the set plus the latched setpoints). *in_p is untouched otherwise. */
 proto_event proto_on_frame(proto_state *st_p, const can_frame_t *frame_p, oismc_input *in_p);
 
+/* One control period of the firmware's clock elapsed: the stored sensor values age (freshness). */
+void proto_on_period(proto_state *st_p);
 /* CRC-8H2F (polynomial 0x2F, MSB first) register update, no init or final XOR. */
 uint8_t proto_crc8_update(uint8_t reg, const uint8_t *data_p, size_t len);
 /* The E2E CRC of an 8-byte frame: CRC-8H2F from 0x00 over data ID low, high, bytes 1..7. */

@@ -63,6 +63,7 @@ SOURCES = {
     "S_WIRE_MAX": "FW_S_MAX",
     "CLOCK_MAX_ADVANCE": "PROTO_CLOCK_MAX_ADVANCE",
     "SET_COMPLETE_MASK": "PROTO_SET_COMPLETE",
+    "SIGNAL_MAX_AGE": "PROTO_SIGNAL_MAX_AGE",
 }
 WATCHDOG_PERIODS = _define("MODE_WATCHDOG_PERIODS")
 TILT_LIMIT_RAW = _define("MODE_TILT_LIMIT_RAW")
@@ -72,6 +73,7 @@ S_WIRE_FRAC = _define("FW_S_WIRE_FRAC")
 S_WIRE_MAX = _define("FW_S_MAX")
 CLOCK_MAX_ADVANCE = _define("PROTO_CLOCK_MAX_ADVANCE")
 SET_COMPLETE_MASK = _define("PROTO_SET_COMPLETE")
+SIGNAL_MAX_AGE = _define("PROTO_SIGNAL_MAX_AGE")
 #: Rejection classes in the order of ``proto_reject_t`` (and of the FwRejects frame): wrong_id, ...
 REJECT_CLASSES = tuple(
     k.removeprefix("PROTO_REJ_").lower()

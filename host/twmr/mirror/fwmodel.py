@@ -25,6 +25,7 @@ from twmr.mirror.fwconst import (
     S_WIRE_FRAC,
     S_WIRE_MAX,
     SET_COMPLETE_MASK,
+    SIGNAL_MAX_AGE,
     TILT_LIMIT_RAW,
     UNSOLICITED,
     WATCHDOG_PERIODS,
@@ -123,6 +124,10 @@ class FirmwareModel:
         self.pending_mask = 0
         self.pending_counter = 0
         self.pending = [0] * 7  # pitch, rate, yaw, enc_l, enc_r, speed_l, speed_r
+        self.fresh_mask = 0  # proto_state.fresh_*: the last valid value of each sensor message (freshness)
+        self.fresh_counter = [0, 0, 0]
+        self.fresh_age = [0, 0, 0]
+        self.stale_sets = 0
         self.position_ref_raw = 0
         self.heading_ref_raw = 0
         self.clock_seen = False
@@ -201,6 +206,7 @@ class FirmwareModel:
             ok = vals[0] != _INT32_MIN and vals[1] != _INT16_MIN
             slots, bit = ((3, 5) if rx == 2 else (4, 6)), (0x02 if rx == 2 else 0x04)
         if not ok:
+            self.fresh_mask &= ~bit
             self.pending_counter = counter
             self.pending_mask |= 0x80
             return self._reject(OUT_OF_RANGE)
@@ -208,10 +214,27 @@ class FirmwareModel:
             self.pending[slot] = v
         self.pending_counter = counter
         self.pending_mask |= bit
+        i = bit.bit_length() - 1
+        self.fresh_mask |= bit
+        self.fresh_counter[i], self.fresh_age[i] = counter, 0
         if self.pending_mask != SET_COMPLETE_MASK:
-            return Verdict("sensor")
+            if rx != 3 or not self._complete_with_fresh(counter):
+                return Verdict("sensor")
+            self.stale_sets += 1
         self.pending_mask = 0
         return Verdict("step")
+
+    def _complete_with_fresh(self, counter: int) -> bool:
+        """``proto_complete_with_fresh``: the missing messages of the set closed by WheelRight, fresh enough."""
+        if self.pending_mask & 0x80:
+            return False
+        for i, bit in enumerate((0x01, 0x02, 0x04)):
+            if self.pending_mask & bit:
+                continue
+            age = e2e.counter_delta(self.fresh_counter[i], counter)
+            if not self.fresh_mask & bit or age == 0 or age > SIGNAL_MAX_AGE or self.fresh_age[i] > SIGNAL_MAX_AGE:
+                return False
+        return True
 
     # -------------------------------------------------------------------- mode.c ----
     def _fault(self, fault: proto_mod.Fault) -> bool:
@@ -236,6 +259,7 @@ class FirmwareModel:
         tx.torque = (UNSOLICITED, 0, 0, self.steps_done & 0xFFFF)
 
     def _tick_into(self, tx: _Tx) -> None:
+        self.fresh_age = [min(a + 1, 255) for a in self.fresh_age]  # proto_on_period
         if self._tick_mode():
             self._zero_torque(tx)
             tx.status = True

@@ -218,7 +218,7 @@ def trajectory(steps: int, *, scenario_name: str = "case3-matched") -> list[Any]
     return [RawInput(*map(int, row)) for row in res.raw]
 
 
-def _reaches_core(msg: Any) -> bool:
+def reaches_core(msg: Any) -> bool:
     """The port's receive filter: standard data frames of the robot's ID block (docs/protocol.md, "Bus")."""
     return (not msg.is_extended_id and not msg.is_remote_frame
             and msg.arbitration_id & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE)  # fmt: skip
@@ -342,7 +342,7 @@ def _run_kind(kind: str, spec: str, *, raws: Sequence[Any], faults: int, max_ste
                 msg = fw_bus.recv(timeout=0) if fw_bus is not None else w.msg
                 if msg is None or msg.arbitration_id != w.msg.arbitration_id or bytes(msg.data) != bytes(w.msg.data):
                     raise HilError(f"{kind}: the virtual bus lost or changed a frame at step {k}")
-                if not _reaches_core(msg):
+                if not reaches_core(msg):
                     continue
                 fid, data = msg.arbitration_id, bytes(msg.data)
                 rep.frames += 1
