@@ -471,6 +471,86 @@ static void test_one_lost_frame_costs_one_set(void)
     CHECK(fw.proto.incomplete_sets == 1u);
 }
 
+/* Freshness (PROTO_SIGNAL_MAX_AGE): WheelRight closes a set that lacks Imu or WheelLeft with their
+ * last values if those are at most that many periods old, by counter and by the firmware's clock. */
+static void test_wheel_right_closes_a_set_with_the_previous_imu(void)
+{
+    can_frame_t f;
+    start_running(); /* set 0: pitch 100 */
+    f = wheel(0, 1u, 1, 1);
+    feed(&f); /* the Imu of set 1 lost */
+    CHECK(spy_steps == 1u);
+    f = wheel(1, 1u, 7, 8);
+    feed(&f);
+    CHECK(spy_steps == 2u && fw.proto.stale_sets == 1u);
+    CHECK(spy_last.pitch_raw == 100 && spy_last.enc_right_raw == 7); /* Imu of set 0, wheels of set 1 */
+    CHECK(find_out(TWMR_TORQUE_COMMAND_FRAME_ID) != NULL && torque_of(find_out(TWMR_TORQUE_COMMAND_FRAME_ID)).sensor_counter == 1u);
+    send_set(2u);
+    CHECK(spy_steps == 3u && fw.proto.incomplete_sets == 0u && rejects_sum() == 0u);
+}
+
+static void test_a_value_older_than_the_max_age_completes_no_set(void)
+{
+    can_frame_t f;
+    start_running();
+    f = wheel(0, 1u, 1, 1);
+    feed(&f);
+    f = wheel(1, 1u, 1, 1);
+    feed(&f); /* set 1 with the Imu of set 0 */
+    f = wheel(0, 2u, 1, 1);
+    feed(&f);
+    f = wheel(1, 2u, 1, 1);
+    feed(&f); /* the Imu of set 0 is two sets old now */
+    CHECK(spy_steps == 2u && fw.proto.stale_sets == 1u);
+    f = imu(3u, 1, 1, 1);
+    feed(&f);
+    f = wheel(1, 3u, 1, 1);
+    feed(&f); /* WheelLeft of set 3 lost: its value is of set 2, one set old */
+    CHECK(spy_steps == 3u && fw.proto.stale_sets == 2u);
+}
+
+static void test_the_firmware_clock_ages_a_value_too(void)
+{
+    can_frame_t f;
+    start_running();
+    tick();
+    tick(); /* two periods: the set-0 values are two periods old whatever their counter says */
+    f = wheel(0, 1u, 1, 1);
+    feed(&f);
+    f = wheel(1, 1u, 1, 1);
+    feed(&f);
+    CHECK(spy_steps == 1u && fw.proto.stale_sets == 0u);
+}
+
+static void test_a_lost_wheel_right_or_a_bad_value_still_costs_the_set(void)
+{
+    can_frame_t f;
+    int ok;
+    start_running();
+    f = imu(1u, 1, 1, 1);
+    feed(&f);
+    f = wheel(0, 1u, 1, 1);
+    feed(&f); /* WheelRight of set 1 lost: nothing closes it */
+    CHECK(spy_steps == 1u);
+    f = imu(2u, -32768, 0, 0); /* out of range: set 2 poisoned */
+    expect_rejected(&f, PROTO_REJ_OUT_OF_RANGE, &ok);
+    CHECK(ok);
+    f = wheel(0, 2u, 1, 1);
+    feed(&f);
+    f = wheel(1, 2u, 1, 1);
+    feed(&f);
+    CHECK(spy_steps == 1u && fw.proto.stale_sets == 0u);
+    send_set(3u);
+    CHECK(spy_steps == 2u);
+    f = imu(4u, -32768, 0, 0); /* a bad Imu: the older one (set 3) is no fresher than it */
+    feed(&f);
+    f = wheel(0, 5u, 1, 1);
+    feed(&f);
+    f = wheel(1, 5u, 1, 1); /* set 5 without Imu, whose last value was out of range */
+    feed(&f);
+    CHECK(spy_steps == 2u && fw.proto.stale_sets == 0u);
+}
+
 static void test_counter_wraps_from_14_to_0(void)
 {
     uint8_t c;
@@ -1009,6 +1089,10 @@ static const test_case TESTS[] = {
     {"skipped_counter_is_rejected_and_resynchronises", test_skipped_counter_is_rejected_and_resynchronises},
     {"counter_window_accepts_a_jump_up_to_max_delta_as_loss", test_counter_window_accepts_a_jump_up_to_max_delta_as_loss},
     {"one_lost_frame_costs_one_set", test_one_lost_frame_costs_one_set},
+    {"wheel_right_closes_a_set_with_the_previous_imu", test_wheel_right_closes_a_set_with_the_previous_imu},
+    {"a_value_older_than_the_max_age_completes_no_set", test_a_value_older_than_the_max_age_completes_no_set},
+    {"the_firmware_clock_ages_a_value_too", test_the_firmware_clock_ages_a_value_too},
+    {"a_lost_wheel_right_or_a_bad_value_still_costs_the_set", test_a_lost_wheel_right_or_a_bad_value_still_costs_the_set},
     {"counter_wraps_from_14_to_0", test_counter_wraps_from_14_to_0},
     {"out_of_range_is_rejected", test_out_of_range_is_rejected},
     {"mismatched_counters_never_step", test_mismatched_counters_never_step},

@@ -11,6 +11,7 @@ from twmr.commands._common import (
     DEFAULT_SEED,
     add_scenario_option,
     check_output_file,
+    count_type,
     duration_type,
     print_written,
     seed_type,
@@ -33,9 +34,15 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Per cell: frames injected, frames built to be rejected and how many were, the firmware's\n"
             "rejection count, false accepts (must be 0), FAULT and the time to it, whether the robot\n"
             "kept its balance, max tilt, frames that differ from the model.\n\n"
-            "--limits adds, per Ts, the largest drop rate and constant delay at which the robot still\n"
-            "balances (a ladder, several seeds for drops). Another Ts builds its own firmware first.\n\n"
-            "Runs inside the vcan guest kernel automatically where this kernel has no CAN (like twmr hil).\n"
+            "--limits adds, per Ts, the largest drop rate per frame kind (every kind at once, then the\n"
+            "sensors, the SimClock, the torque frames alone) and the largest constant delay at which the\n"
+            "robot still balances: a bisection over a grid of rates, every rate run with --seeds seeds\n"
+            "that must all balance. Another Ts builds its own firmware first.\n\n"
+            "Where the runs go (--target): the matrix runs inside the vcan guest kernel (automatically\n"
+            "where this kernel has no CAN, like twmr hil), the limits on the in-process firmware core:\n"
+            "the same C core, fault injector, firmware model and plant at host speed, without the socket\n"
+            "(docs/faults.md, 'Limits of balance'). --target guest puts everything in the guest,\n"
+            "--target inproc everything in-process.\n"
             "Exit status 1 when a requirement fails: a false accept, a frame differing from the model,\n"
             "torque beyond its limit, a crash or sanitizer report, a restart the host missed."
         ),
@@ -44,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "  twmr faults --quick                       # the reduced matrix CI runs (~2 min in the guest)\n"
             "  twmr faults --json --markdown out/faults.md\n"
             "  twmr faults --scenario case1-rates --specs 'drop=0.02' 'burst=20ms@1s'\n"
-            "  twmr faults --limits --ts-ms 5,10 --no-matrix\n"
+            "  twmr faults --limits --no-matrix --duration 10 --jobs 2   # the table of docs/faults.md\n"
+            "  twmr faults --limits --no-matrix --ts-ms 5,10 --seeds 3\n"
         ),
     )
     p.add_argument("--quick", action="store_true", help="the reduced matrix (one scenario, each kind once, 1.5 s)")
@@ -58,6 +66,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"seed of the fault RNGs (default {DEFAULT_SEED})")  # fmt: skip
     p.add_argument("--limits", action="store_true", help="also search the largest drop rate and delay per Ts")
     p.add_argument("--no-matrix", action="store_true", help="with --limits: only the limit search")
+    p.add_argument("--target", choices=("auto", *faults.TARGETS), default="auto",
+                   help="where the runs go: auto = the matrix in the vcan guest, the limits in-process (default)")
+    p.add_argument("--seeds", type=count_type(len(faults.LIMIT_SEEDS)), default=len(faults.LIMIT_SEEDS),
+                   metavar="N", help=f"with --limits: seeds 1..N per drop rate, all must balance "
+                   f"(default {len(faults.LIMIT_SEEDS)})")
+    p.add_argument("--jobs", type=count_type(64), default=1, metavar="N",
+                   help="with --limits in-process: run the seeds of a rate in N processes (default 1)")
     p.add_argument("--channel", default="vcan0", help="vcan channel (default vcan0)")
     p.add_argument("--vm", choices=("auto", "always", "never"), default="auto",
                    help="run inside the vcan guest kernel: auto = when this kernel has no CAN")  # fmt: skip
@@ -102,34 +117,101 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--duration must be positive, got {duration}")
     if args.no_matrix and not args.limits:
         raise UsageError("--no-matrix without --limits leaves nothing to run")
+    if args.seeds < 1:
+        raise UsageError("--seeds must be at least 1")
+    if args.jobs < 1:
+        raise UsageError("--jobs must be at least 1")
     matrix = _matrix(args)
     if args.markdown is not None:
         check_output_file("--markdown", args.markdown, (".md", ".markdown"))
+    # The limits in-process (auto, inproc) run here and now; what is left for the guest goes there.
+    limits_here = args.limits and args.target != "guest" and args.result_file is None
+    if limits_here and not matrix:
+        return _limits_only(args, scenarios, ts_list, duration)
     controller: faults.DelayLimits = {}
     if args.limits and args.result_file is None:
         # The controller's own delay tolerance: simulation only, on this side (quick here, slow in the guest).
         controller = {ts: faults.controller_delay_limit(ts, scenarios[0]) for ts in ts_list}
+    if args.target == "inproc" and args.result_file is None:
+        report = _run_here(args, matrix, scenarios, ts_list, duration)
+        report["controller_delay_limit_ms"] = {str(k): v for k, v in controller.items()}
+        if "limits" in report:
+            report["limits_markdown"] = faults.limits_table(_limits_of(report), controller)
+        return _print(args, report)
     if guest.needs_vm(args.vm, "socketcan", args.channel):
         ts_text = ", ".join(f"{t:g}" for t in ts_list)
         print(f"twmr: faults: building (or reusing) the sanitizer firmware for Ts = {ts_text} ms", file=sys.stderr)
         faults.prepare(ts_list, scenarios)  # build on the host: a compiler in the emulated guest is slow
         argv = sys.argv[2:] if sys.argv[1:2] == ["faults"] else _rebuild_argv(args)
-        report = guest.run_command_in_guest("faults", guest.strip_options(argv, ("--vm", "--result-file",
-                                            "--markdown")), {"--markdown": args.markdown})  # fmt: skip
+        strip = ("--vm", "--result-file", "--markdown", "--jobs") + (("--limits",) if limits_here else ())
+        report = guest.run_command_in_guest("faults", guest.strip_options(argv, strip),
+                                            {"--markdown": args.markdown})  # fmt: skip
     else:
+        saved, args.limits = args.limits, args.limits and not limits_here
         report = _run_here(args, matrix, scenarios, ts_list, duration)
+        args.limits = saved
         if args.markdown is not None:
             args.markdown.write_text(report["markdown"] + "\n\n" + report.get("limits_markdown", "") + "\n")
         if args.result_file is not None:
             args.result_file.write_text(json.dumps(report))
+    if limits_here:
+        lim_report = _search(args, scenarios, ts_list, duration)
+        report.update({k: v for k, v in lim_report.items() if k != "problems"})
+        report["problems"] = report["problems"] + lim_report["problems"]
     if args.limits and "limits" in report and not args.result_file:
-        limits = [faults.Limit(**{k: v for k, v in d.items()}) for d in report["limits"]]
         report["controller_delay_limit_ms"] = {str(k): v for k, v in controller.items()}
-        report["limits_markdown"] = faults.limits_table(limits, controller)
-        if args.markdown is not None:
-            args.markdown.write_text(report["markdown"] + "\n\n" + report["limits_markdown"] + "\n")
+        report["limits_markdown"] = faults.limits_table(_limits_of(report), controller)
     if args.result_file is not None:
         return 1 if report["problems"] else 0  # inside the guest: the host prints the report
+    return _print(args, report)
+
+
+def _limits_of(report: dict) -> list[faults.Limit]:
+    return [faults.Limit(**d) for d in report["limits"]]
+
+
+def _search(args: argparse.Namespace, scenarios: list[str], ts_list: list[float], duration: float) -> dict:
+    """The limit search here (in-process), with a progress bar on stderr; its report part."""
+    from tqdm import tqdm
+
+    seeds = faults.LIMIT_SEEDS[: args.seeds]
+    n_grid = len(faults.DROP_GRID).bit_length() * len(seeds) * len(faults.LIMIT_GROUPS)
+    total = len(ts_list) * (n_grid + len(faults.DELAY_LADDER_MS).bit_length())
+    bar = tqdm(total=total, unit="run", desc="twmr faults --limits", file=sys.stderr, leave=False,
+               disable=args.json and not sys.stderr.isatty())  # fmt: skip
+
+    def progress(row: faults.Cell | dict) -> None:
+        r = row.row() if isinstance(row, faults.Cell) else row
+        bar.set_postfix_str(f"{r['kind']} {r['rate']} seed {r['seed']}: {'held' if r['balance_held'] else r['fault']}")
+        bar.update(1)
+
+    try:
+        limits = faults.search_limits(ts_list, scenarios[0], seeds=seeds, duration_s=duration, channel=args.channel,
+                                      target="inproc" if args.target != "guest" else "guest", jobs=args.jobs,
+                                      progress=progress)  # fmt: skip
+    finally:
+        bar.close()
+    problems = [f"limits {lim.what} Ts {lim.ts_ms:g} ms: {r['spec']} seed {r['seed']}: {r['false_accepts']} false "
+                f"accepts, {r['mismatches']} frames differ from the model" for lim in limits for r in lim.runs
+                if r["false_accepts"] or r["mismatches"]]  # fmt: skip
+    return {"limits": [lim.__dict__ for lim in limits], "limits_target": "inproc" if args.target != "guest" else
+            "guest", "limits_seeds": list(seeds), "limits_duration_s": duration, "problems": problems}  # fmt: skip
+
+
+def _limits_only(args: argparse.Namespace, scenarios: list[str], ts_list: list[float], duration: float) -> int:
+    """``--limits --no-matrix`` in-process: no guest at all."""
+    controller = {ts: faults.controller_delay_limit(ts, scenarios[0]) for ts in ts_list}
+    report: dict = {"duration_s": duration, "seed": args.seed, "ts_ms": ts_list, "cells": [], "markdown": "",
+                    **_search(args, scenarios, ts_list, duration)}  # fmt: skip
+    report["controller_delay_limit_ms"] = {str(k): v for k, v in controller.items()}
+    report["limits_markdown"] = faults.limits_table(_limits_of(report), controller)
+    return _print(args, report)
+
+
+def _print(args: argparse.Namespace, report: dict) -> int:
+    if args.markdown is not None:
+        parts = [report["markdown"], report.get("limits_markdown", "")]
+        args.markdown.write_text("\n\n".join(p for p in parts if p) + "\n")
     if args.json:
         print(json.dumps({**report, "files": [str(args.markdown)] if args.markdown else []}, indent=2))
     else:
@@ -147,7 +229,8 @@ def _run_here(args: argparse.Namespace, matrix: list[tuple[str, str, str]], scen
               f"({r['wall_s']} s)", file=sys.stderr)  # fmt: skip
 
     cells = faults.run_matrix(matrix, scenarios, ts_list=ts_list, seed=args.seed, duration_s=duration,
-                              channel=args.channel, log_dir=args.logs, progress=progress)  # fmt: skip
+                              channel=args.channel, log_dir=args.logs, progress=progress,
+                              target="inproc" if args.target == "inproc" else "guest")  # fmt: skip
     report: dict = {
         "duration_s": duration,
         "seed": args.seed,
@@ -157,10 +240,10 @@ def _run_here(args: argparse.Namespace, matrix: list[tuple[str, str, str]], scen
         "problems": faults.verdict(cells),
     }
     if args.limits:
-        limits = faults.search_limits(ts_list, scenarios[0], duration_s=duration, channel=args.channel,
-                                      progress=progress)  # fmt: skip
-        report["limits"] = [lim.__dict__ for lim in limits]
-        report["limits_markdown"] = faults.limits_table(limits)
+        lim_report = _search(args, scenarios, ts_list, duration)
+        report["problems"] += lim_report.pop("problems")
+        report.update(lim_report)
+        report["limits_markdown"] = faults.limits_table(_limits_of(report))
     return report
 
 
@@ -176,6 +259,7 @@ def _rebuild_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--duration", str(args.duration)]
     if args.limits:
         argv.append("--limits")
+    argv += ["--seeds", str(args.seeds), "--target", args.target]
     if args.no_matrix:
         argv.append("--no-matrix")
     if args.json:

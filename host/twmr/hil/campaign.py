@@ -8,9 +8,15 @@ firmware's and the host's rejection counts, time to FAULT, whether balance
 was held, max tilt, and any frame of the firmware that differs from the
 model's prediction.
 
-``limits`` searches, per sample time, the largest drop rate and the largest
-constant delay at which the robot still balances: a ladder of values, each
-run with several seeds for drops, stopping at the first that fails.
+``search_limits`` searches, per sample time, the largest drop rate per frame
+kind (``LIMIT_GROUPS``) and the largest constant delay at which the robot
+still balances: a bisection over a grid of values (``DROP_GRID``,
+``DELAY_LADDER_MS``), every drop rate run with several seeds (all must
+balance), the seeds fanned out over ``jobs`` processes. Its cells run on the
+in-process firmware core by default (``target="inproc"``,
+``twmr.hil.inprocfw``: the same C core, injector, oracle and plant at host
+speed; docs/faults.md says what it leaves out) or in the vcan guest
+(``target="guest"``).
 
 A design for another Ts gets its own firmware: its constants are generated
 with ``twmr.fixedpoint.codegen`` into ``build/config-<hash>/`` and built with the
@@ -97,14 +103,24 @@ QUICK_MATRIX: tuple[tuple[str, str, str], ...] = (
 )
 QUICK_SCENARIOS = ("case3-matched",)
 FULL_SCENARIOS = ("case3-matched", "case1-tilt-position")
-#: Ladders of the limit search (ascending).
-DROP_LADDER = (0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.08)
-#: The drop-rate limit loses frames of every kind: the host's (sensors, command, SimClock: ``all``) and,
-#: where the spec parser supports it, the firmware's TorqueCommand on its way back (``torque``).
+#: The grids the limit search bisects (ascending): drop rates per targeted frame, constant delays.
+DROP_GRID = (0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1, 0.15, 0.2, 0.3)
+DELAY_LADDER_MS = (1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0)
+#: The drop-rate limit loses frames of every kind: the host's (sensors, command, SimClock: ``all``) and
+#: the firmware's TorqueCommand on its way back (``torque``).
 DROP_LIMIT_TARGETS = ("all", "torque")
+#: (what, targets) of the drop-rate searches: every frame kind at once (the issue's target), then each
+#: kind alone. HostCommand frames go out only at ENABLE / CLEAR_FAULT, so they have no rate of their own.
+LIMIT_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("drop: every frame kind", DROP_LIMIT_TARGETS),
+    ("drop: sensors", ("sensors",)),
+    ("drop: SimClock", ("clock",)),
+    ("drop: torque", ("torque",)),
+)
 #: Seeds of every drop-rate rung (all must balance).
 LIMIT_SEEDS = (1, 2, 3, 4, 5)
-DELAY_LADDER_MS = (1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 40.0)
+#: Where the cells of a campaign run: the vcan guest (the Linux firmware, the sanitizer build) or in-process.
+TARGETS = ("guest", "inproc")
 #: Kinds whose false accepts must be 0 (every frame of theirs is built to be rejected).
 ZERO_FALSE_ACCEPT_KINDS = ("corrupt", "masq", "dup", "flood", "mixed")
 
@@ -138,13 +154,13 @@ def runnable(matrix: Sequence[tuple[str, str, str]],
     return out
 
 
-def drop_limit_spec(rate: float) -> str:
-    """The spec of one drop-rate rung: ``drop[T]=rate@1ms-`` for every target of DROP_LIMIT_TARGETS the parser takes.
+def drop_limit_spec(rate: float, targets: Sequence[str] = DROP_LIMIT_TARGETS) -> str:
+    """The spec of one drop-rate rung: ``drop[T]=rate@1ms-`` for every target T the parser takes.
 
     From 1 ms on: the ENABLE that starts the run (t = 0) is not part of the experiment (a run whose ENABLE
     was dropped never starts, which is not a loss of balance).
     """
-    items = [f"drop[{t}]={rate:g}@1ms-" for t in DROP_LIMIT_TARGETS]
+    items = [f"drop[{t}]={rate:g}@1ms-" for t in targets]
     return ",".join(i for i in items if spec_supported(i) is None)
 
 
@@ -241,18 +257,39 @@ def prepare(ts_list: Sequence[float], scenarios: Sequence[str]) -> dict[tuple[fl
     return out
 
 
+@functools.cache
+def _inproc_setup(ts_ms: float, scen_name: str) -> tuple[DesignFile, Path]:
+    """(design, in-process core library) of a scenario at a Ts, once per process."""
+    from twmr.target.inproc import library_for
+
+    df = scenario_design(design_for_ts(ts_ms), scenario(scen_name))
+    return df, library_for(df)
+
+
 def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 5.0, seed: int = 1,
-             duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None) -> Cell:  # fmt: skip
-    """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware."""
+             duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None,
+             target: str = "guest") -> Cell:  # fmt: skip
+    """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware over vcan (``target="guest"``)
+    or on the in-process core (``"inproc"``: its own in-memory wire, ``channel`` unused)."""
     cell = Cell(kind, rate, spec, scen_name, ts_ms, seed)
     scen = scenario(scen_name)
-    df, _, exe = _cell_setup(ts_ms, scen_name)
     stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
     t0 = time.monotonic()
     try:
+        firmware: Any
+        if target == "inproc":
+            from twmr.hil.inprocfw import INTERFACE, InProcessEndpoint
+
+            df, lib = _inproc_setup(ts_ms, scen_name)
+            firmware = InProcessEndpoint(lib)
+            # Every answer is on the wire before the host waits: a short wait only bounds a missing frame.
+            where = {"interface": INTERFACE, "channel": firmware.channel, "timeout_s": 0.05}
+        else:
+            df, _, firmware = _cell_setup(ts_ms, scen_name)
+            where = {"channel": channel, "timeout_s": 2.0}
         res = run_hil(
-            scen.name, design=df, plant_preset=df.plant, faults=spec, seed=seed, channel=channel, firmware=exe,
-            duration_s=duration_s, timeout_s=2.0,
+            scen.name, design=df, plant_preset=df.plant, faults=spec, seed=seed, firmware=firmware,
+            duration_s=duration_s, **where,
             log_path=log_dir / f"{stem}.log" if log_dir is not None else None,
             events_path=log_dir / f"{stem}.faults.jsonl" if log_dir is not None else None,
         )  # fmt: skip
@@ -271,7 +308,7 @@ def _slug(spec: str) -> str:
 
 def run_matrix(matrix: Sequence[tuple[str, str, str]], scenarios: Sequence[str], *, ts_list: Sequence[float] = (5.0,),
                seed: int = 1, duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None,
-               progress: Callable[[Cell], None] | None = None) -> list[Cell]:  # fmt: skip
+               progress: Callable[[Cell], None] | None = None, target: str = "guest") -> list[Cell]:  # fmt: skip
     """Every (matrix row, scenario, Ts) cell; a row whose spec the parser rejects is skipped, its reason printed."""
     import sys
 
@@ -284,7 +321,7 @@ def run_matrix(matrix: Sequence[tuple[str, str, str]], scenarios: Sequence[str],
         for name in scenarios:
             for kind, rate, spec in matrix:
                 cell = run_cell(kind, rate, spec, name, ts_ms=ts_ms, seed=seed, duration_s=duration_s,
-                                channel=channel, log_dir=log_dir)  # fmt: skip
+                                channel=channel, log_dir=log_dir, target=target)  # fmt: skip
                 cells.append(cell)
                 if progress is not None:
                     progress(cell)
@@ -293,7 +330,7 @@ def run_matrix(matrix: Sequence[tuple[str, str, str]], scenarios: Sequence[str],
 
 @dataclass
 class Limit:
-    """The largest value of a ladder at which every run balanced (None: not even the first)."""
+    """The largest value of a grid at which every run balanced (None: not even the first) and the first that failed."""
 
     what: str
     ts_ms: float
@@ -301,36 +338,106 @@ class Limit:
     largest_ok: float | None
     first_failing: float | None
     runs: list[dict[str, object]] = field(default_factory=list)
+    #: "seed S: FAULT at t = T s" (or "fell", an error) of the first failing value's first failing run
+    first_failure: str | None = None
+
+
+def cell_failure(r: dict[str, Any]) -> str | None:
+    """None if the run kept its balance, else what ended it, in a few words."""
+    if r.get("balance_held") and not r.get("error") and not r.get("mismatches"):
+        return None
+    if r.get("error"):
+        return f"seed {r['seed']}: {r['error']}"
+    if r.get("mismatches"):
+        return f"seed {r['seed']}: {r['mismatches']} frames differ from the model"
+    ts = float(r["ts_ms"]) * 1e-3
+    at = f"t = {int(r['steps']) * ts:.3f} s" if r.get("steps") else "the start"
+    return f"seed {r['seed']}: {r['fault'] or 'lost balance'} at {at}"
+
+
+def _run_cell_row(args: tuple[Any, ...]) -> dict[str, object]:
+    """``run_cell(*args[:4], **args[4]).row()`` (a module-level function: a process pool pickles it)."""
+    return run_cell(*args[:4], **args[4]).row()
+
+
+def bisect_grid(grid: Sequence[float], passes: Callable[[float], bool]) -> tuple[float | None, float | None]:
+    """(largest value of ``grid`` that passes, smallest that fails), assuming pass/fail is monotone along it.
+
+    ceil(log2(len + 1)) probes instead of the whole ladder; None where no value passed / none failed.
+    """
+    lo, hi = -1, len(grid)  # grid[lo] passed, grid[hi] failed (virtual ends)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if passes(grid[mid]):
+            lo = mid
+        else:
+            hi = mid
+    return (grid[lo] if lo >= 0 else None), (grid[hi] if hi < len(grid) else None)
 
 
 def search_limits(ts_list: Sequence[float], scen_name: str, *, seeds: Sequence[int] = LIMIT_SEEDS,
-                  duration_s: float = 3.0, channel: str = "vcan0",
-                  progress: Callable[[Cell], None] | None = None) -> list[Limit]:  # fmt: skip
-    """Per Ts: the largest drop rate (all ``seeds`` must balance) and the largest constant delay that balance."""
+                  duration_s: float = 3.0, channel: str = "vcan0", target: str = "inproc", jobs: int = 1,
+                  groups: Sequence[tuple[str, Sequence[str]]] = LIMIT_GROUPS, delay: bool = True,
+                  progress: Callable[[Cell | dict[str, object]], None] | None = None) -> list[Limit]:  # fmt: skip
+    """Per Ts: the largest drop rate per frame kind (``groups``; every seed must balance) and the largest
+    constant delay (one run) that balance, each by bisection over its grid (``bisect_grid``).
+
+    The seeds of a drop rate run in ``jobs`` processes at once (``target="inproc"``; the guest has one vcan).
+    ``progress`` hears of every run (its ``Cell.row()``).
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    if target not in TARGETS:
+        raise UsageError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
+    pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 and target == "inproc" else None
     limits = []
-    for ts_ms in ts_list:
-        for what, ladder, make, runs_seeds in (
-            ("drop rate", DROP_LADDER, drop_limit_spec, seeds),
-            ("delay ms", DELAY_LADDER_MS, lambda v: f"delay={v:g}ms", seeds[:1]),
-        ):
-            lim = Limit(what, ts_ms, scen_name, None, None)
-            for v in ladder:
-                ok = True
-                for s in runs_seeds:
-                    cell = run_cell(what, f"{v:g}", make(v), scen_name, ts_ms=ts_ms, seed=s, duration_s=duration_s,
-                                    channel=channel)  # fmt: skip
-                    if progress is not None:
-                        progress(cell)
-                    lim.runs.append(cell.row())
-                    if not cell.report.get("balance_held") or cell.error or cell.mismatches:
-                        ok = False
-                        break
-                if not ok:
-                    lim.first_failing = v
-                    break
-                lim.largest_ok = v
-            limits.append(lim)
+
+    def runs_of(what: str, value: float, spec: str, ts_ms: float, run_seeds: Sequence[int]) -> list[dict[str, object]]:
+        kw = {"ts_ms": ts_ms, "duration_s": duration_s, "channel": channel, "target": target}
+        args = [(what, f"{value:g}", spec, scen_name, {**kw, "seed": s}) for s in run_seeds]
+        rows = []
+        for row in (pool.map(_run_cell_row, args) if pool is not None else map(_run_cell_row, args)):
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+        return rows
+
+    try:
+        for ts_ms in ts_list:
+            searches: list[tuple[str, Sequence[float], Callable[[float], str], Sequence[int]]] = [
+                (what, DROP_GRID, functools.partial(_group_spec, targets=tuple(targets)), seeds)
+                for what, targets in groups
+            ]
+            if delay:
+                searches.append(("delay ms", DELAY_LADDER_MS, _delay_spec, seeds[:1]))
+            for what, grid, make, run_seeds in searches:
+                lim = Limit(what, ts_ms, scen_name, None, None)
+
+                def passes(v: float, lim: Limit = lim, what: str = what, make: Callable[[float], str] = make,
+                           run_seeds: Sequence[int] = run_seeds, ts_ms: float = ts_ms) -> bool:  # fmt: skip
+                    rows = runs_of(what, v, make(v), ts_ms, run_seeds)
+                    lim.runs += rows
+                    bad = [f for f in map(cell_failure, rows) if f is not None]
+                    if bad and (lim.first_failing is None or v < lim.first_failing):
+                        lim.first_failing, lim.first_failure = v, bad[0]
+                    return not bad
+
+                lim.largest_ok, lim.first_failing = bisect_grid(grid, passes)
+                if lim.first_failing is None:
+                    lim.first_failure = None
+                limits.append(lim)
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return limits
+
+
+def _group_spec(rate: float, targets: tuple[str, ...]) -> str:
+    return drop_limit_spec(rate, targets)
+
+
+def _delay_spec(ms: float) -> str:
+    return f"delay={ms:g}ms"
 
 
 def controller_delay_limit(ts_ms: float, scen_name: str, *, duration_s: float = 5.0,
@@ -421,25 +528,24 @@ DelayLimits = dict[float, tuple[float | None, float | None]]
 
 
 def limits_table(limits: Sequence[Limit], controller: DelayLimits | None = None) -> str:
-    """The limit search as a Markdown table; ``controller``: ``controller_delay_limit`` per Ts (ms)."""
-    head = ("Ts ms", "scenario", "largest drop rate that balances", "first failing",
-            "largest delay ms that balances", "first failing", "controller alone: delay ms ok / failing")  # fmt: skip
+    """The limit search as a Markdown table, one row per (Ts, search); ``controller``: ``controller_delay_limit``."""
+    head = ("Ts ms", "scenario", "search", "largest that balances", "first failing", "first failure",
+            "runs")  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_ts: dict[float, dict[str, Limit]] = {}
+
+    def fmt(v: float | None, what: str) -> str:
+        if v is None:
+            return "-"
+        return f"{v:g} ms" if what.startswith("delay") else f"{v * 100:g} %"
+
     for lim in limits:
-        by_ts.setdefault(lim.ts_ms, {})[lim.what] = lim
-
-    def fmt(v: float | None) -> str:
-        return "-" if v is None else f"{v:g}"
-
-    for ts_ms, d in by_ts.items():
-        cols = [d[w].scenario for w in d][:1] or ["-"]
-        for what in ("drop rate", "delay ms"):
-            found = d.get(what)
-            cols += [fmt(found.largest_ok if found else None), fmt(found.first_failing if found else None)]
-        ok, bad = (controller or {}).get(ts_ms, (None, None))
-        cols.append(f"{fmt(ok)} / {fmt(bad)}" if controller else "-")
-        lines.append(f"| {ts_ms:g} | " + " | ".join(cols) + " |")
+        vals = (f"{lim.ts_ms:g}", lim.scenario, lim.what, fmt(lim.largest_ok, lim.what),
+                fmt(lim.first_failing, lim.what), lim.first_failure or "-", len(lim.runs))  # fmt: skip
+        lines.append("| " + " | ".join(str(v) for v in vals) + " |")
+    for ts_ms, (ok, bad) in (controller or {}).items():
+        scen = next((lim.scenario for lim in limits if lim.ts_ms == ts_ms), "-")
+        lines.append(f"| {ts_ms:g} | {scen} | delay, the controller alone (no CAN, no watchdog) | "
+                     f"{fmt(ok, 'delay')} | {fmt(bad, 'delay')} | - | - |")  # fmt: skip
     return "\n".join(lines)
 
 

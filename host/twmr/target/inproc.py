@@ -65,6 +65,30 @@ def build(*, quiet: bool = True) -> Path:
     return LIBRARY
 
 
+def library_for(df: Any) -> Path:
+    """The shared library of the core built with the constants of design ``df`` (built or brought up to date).
+
+    The committed design is ``build/inproc/libtwmr-fw.so``; any other (another Ts, a scenario variant) gets
+    its constants generated into ``build/config-<hash>/`` (``twmr.target.verify.config_dir``) and its own
+    library in ``build/fw-<hash>/inproc/``, as the Linux firmware does (``twmr.hil.loop.firmware_for``).
+    """
+    from twmr.target import verify as verify
+
+    cfg = verify.config_dir(df)
+    if cfg.resolve() == (REPO_ROOT / "firmware" / "generated").resolve():
+        lib, args = LIBRARY, [str(LIBRARY)]
+    else:
+        out = REPO_ROOT / "build" / f"fw-{df.sha256()[:16]}"
+        lib = out / "inproc" / LIBRARY.name
+        args = [f"BUILD={out}", f"CFG={cfg}", str(lib)]
+    r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc"), *args], capture_output=True,
+                       text=True, check=False)  # fmt: skip
+    if r.returncode != 0:
+        raise HilError(f"building the in-process firmware for design {df.sha256()[:12]} failed: "
+                       f"{r.stderr.strip()[-400:]}")  # fmt: skip
+    return lib
+
+
 class InProcessFirmware:
     """The compiled firmware core as an in-process endpoint (see the module docstring).
 
