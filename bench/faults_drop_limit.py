@@ -1,43 +1,64 @@
-"""Drop-rate rungs of the limit search, one spec per rung, inside the vcan guest (docs/faults.md, "Limits of balance").
+"""Drop-rate cells on both targets of the limit search: the Linux firmware over vcan and the in-process core.
 
-The rule of ``twmr.hil.campaign.search_limits``: a rung passes only if every seed (1-5) keeps its balance for the
-whole run; a rung stops at its first failing seed. Each run is one ``twmr.hil.campaign.run_cell`` (case3-matched,
-Ts 5 ms, the sanitizer firmware). Prints one JSON line per run, then a Markdown table.
+The limits of ``twmr faults --limits`` run on the in-process core (``twmr.hil.campaign.run_cell(target="inproc")``);
+this runs the same cells (spec, seed, case3-matched, Ts 5 ms) on both targets inside the vcan guest, one after
+the other, and prints per run the verdict of each (FAULT, its instant, balance, false accepts, mismatches)
+and the wall time, then whether every verdict agrees and the wall-time ratio guest / in-process, both measured
+in this run (docs/faults.md, "Limits of balance"). One JSON line per pair, then a Markdown table.
 
-    bash hil/vm/run-in-guest.sh --rwdir build/g --timeout 3600 -- \\
-        .venv/bin/python bench/faults_drop_limit.py 'drop[all]=0.01@1ms-' 'drop[all]=0.02@1ms-'
+    bash hil/vm/run-in-guest.sh --rwdir build/g --timeout 1800 -- \\
+        .venv/bin/python bench/faults_drop_limit.py --seeds 1,2,3 'drop[all]=0.02@1ms-'
+
+``--targets inproc`` runs only the in-process cells (on the host too: no CAN needed).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 
-from twmr.hil import campaign as faults
+from twmr.hil import campaign as campaign
+
+VERDICT = ("fault", "time_to_fault_ms", "balance_held", "false_accepts", "mismatches", "steps", "fw_rejected")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("specs", nargs="+", help="one fault spec per rung")
     p.add_argument("--duration", type=float, default=10.0, help="seconds per run (default 10)")
+    p.add_argument("--seeds", default="1,2,3,4,5", help="seeds, comma-separated (default 1,2,3,4,5)")
+    p.add_argument("--targets", default="guest,inproc", help="targets, comma-separated (default guest,inproc)")
     args = p.parse_args()
-    rows = []
+    seeds = [int(s) for s in args.seeds.split(",")]
+    targets = [t for t in args.targets.split(",") if t]
+    lines = []
+    wall = dict.fromkeys(targets, 0.0)
+    agree = True
     for spec in args.specs:
-        runs = []
-        for seed in faults.LIMIT_SEEDS:
-            cell = faults.run_cell("drop rate", spec, spec, "case3-matched", ts_ms=5.0, seed=seed,
-                                   duration_s=args.duration)  # fmt: skip
-            r = cell.row()
-            print(json.dumps(r), flush=True)
-            runs.append(r)
-            if not r["balance_held"] or cell.error or cell.mismatches:
-                break
-        ok = all(r["balance_held"] for r in runs) and len(runs) == len(faults.LIMIT_SEEDS)
-        bad = next((r for r in runs if not r["balance_held"]), None)
-        first = "-" if bad is None else f"seed {bad['seed']}: {bad['fault'] or bad['error']} at {bad['steps']} steps"
-        verdict = "balances" if ok else "fails"
-        rows.append(f"| `{spec}` | {len(runs)} of {len(faults.LIMIT_SEEDS)} run | {verdict} | {first} |")
-    print("| drop spec | seeds | result | first failure |\n|---|---|---|---|\n" + "\n".join(rows))
+        for seed in seeds:
+            rows = {}
+            for target in targets:
+                t0 = time.monotonic()
+                rows[target] = campaign.run_cell("drop rate", spec, spec, "case3-matched", ts_ms=5.0, seed=seed,
+                                                 duration_s=args.duration, target=target).row()  # fmt: skip
+                wall[target] += time.monotonic() - t0
+            verdicts = {t: {k: r[k] for k in VERDICT} for t, r in rows.items()}
+            same = len({json.dumps(v, sort_keys=True) for v in verdicts.values()}) == 1
+            agree &= same
+            print(json.dumps({"spec": spec, "seed": seed, "same": same, **verdicts,
+                              "wall_s": {t: r["wall_s"] for t, r in rows.items()}}), flush=True)  # fmt: skip
+            v = next(iter(verdicts.values()))
+            what = "balances" if v["balance_held"] else f"{v['fault']} at {v['steps'] * 5e-3:.3f} s"
+            lines.append(f"| `{spec}` | {seed} | {what} | {'yes' if same else 'NO'} | "
+                         + " | ".join(f"{rows[t]['wall_s']:.1f}" for t in targets) + " |")  # fmt: skip
+    print("| spec | seed | result | same verdict on " + " and ".join(targets) + " | "
+          + " | ".join(f"wall s {t}" for t in targets) + " |")  # fmt: skip
+    print("|" + "---|" * (4 + len(targets)))
+    print("\n".join(lines))
+    if len(targets) == 2 and wall[targets[1]] > 0:
+        print(f"\nverdicts agree: {agree}; wall time {targets[0]} / {targets[1]}: "
+              f"{wall[targets[0]]:.1f} s / {wall[targets[1]]:.1f} s = {wall[targets[0]] / wall[targets[1]]:.1f}x")
 
 
 if __name__ == "__main__":

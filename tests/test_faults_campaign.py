@@ -35,3 +35,28 @@ def test_the_table_has_the_actuator_columns():
     md = faults.markdown_table([cell])
     assert md.splitlines()[0].endswith("| host rejects | torque frames lost | actuator timeouts |")
     assert md.splitlines()[2].endswith("| 2 | 7 | 1 |")
+
+
+def test_the_bisection_finds_the_edge_of_a_monotone_grid_in_log_probes():
+    grid = faults.DROP_GRID
+    for edge in range(len(grid) + 1):  # grid[:edge] pass, grid[edge:] fail
+        probes: list[float] = []
+
+        def passes(v: float, edge: int = edge, probes: list[float] = probes) -> bool:
+            probes.append(v)
+            return grid.index(v) < edge
+
+        ok, bad = faults.bisect_grid(grid, passes)
+        assert ok == (grid[edge - 1] if edge else None) and bad == (grid[edge] if edge < len(grid) else None)
+        assert len(probes) <= len(grid).bit_length() < len(grid)
+
+
+def test_every_frame_kind_has_its_drop_search_and_the_table_names_the_first_failure():
+    targets = {t for _what, ts in faults.LIMIT_GROUPS for t in ts}
+    assert {"all", "torque", "sensors", "clock"} <= targets
+    lim = faults.Limit("drop: sensors", 5.0, "case3-matched", 0.03, 0.04, runs=[{}], first_failure="seed 4: WATCHDOG")
+    md = faults.limits_table([lim], {5.0: (50.0, 55.0)})
+    assert "| 5 | case3-matched | drop: sensors | 3 % | 4 % | seed 4: WATCHDOG | 1 |" in md
+    assert "| 50 ms | 55 ms |" in md
+    row = {"seed": 4, "ts_ms": 5.0, "steps": 61, "fault": "WATCHDOG", "balance_held": False, "mismatches": 0}
+    assert faults.cell_failure(row) == "seed 4: WATCHDOG at t = 0.305 s"

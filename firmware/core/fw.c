@@ -276,6 +276,9 @@ void fw_on_frame(fw_state *st_p, const can_frame_t *in_p, fw_out_frames *out_p)
         for (i = 0u; i < ev.clock_ticks; i++) {
             fw_tick_into(st_p, &tx);
         }
+        if (ev.clock_ticks > 0u) {
+            mode_on_clock_done(&st_p->mode);
+        }
         break;
     }
     case PROTO_EV_REJECTED:
@@ -303,6 +306,7 @@ void fw_on_tick(fw_state *st_p, fw_out_frames *out_p)
     out_p->count = 0u;
     fw_pending_clear(&tx);
     fw_tick_into(st_p, &tx);
+    mode_on_clock_done(&st_p->mode);
     fw_flush(st_p, &tx, out_p);
 }
 

@@ -6,7 +6,7 @@ void mode_init(mode_state *st_p)
     st_p->mode = FW_MODE_IDLE;
     st_p->fault = FW_FAULT_NONE;
     st_p->missed_periods = 0u;
-    st_p->stepped = false;
+    st_p->steps_pending = 0u;
 }
 
 mode_transition_t mode_fault(mode_state *st_p, fw_fault_t fault)
@@ -31,7 +31,7 @@ mode_transition_t mode_on_request(mode_state *st_p, uint8_t request)
         /* The watchdog starts counting from the enable, not from the last
          * step seen while idle. */
         st_p->missed_periods = 0u;
-        st_p->stepped = false;
+        st_p->steps_pending = 0u;
         return MODE_TR_ENABLED;
     case MODE_REQ_DISABLE:
         if (st_p->mode != FW_MODE_RUN) {
@@ -54,7 +54,9 @@ mode_transition_t mode_on_request(mode_state *st_p, uint8_t request)
 mode_transition_t mode_on_step(mode_state *st_p, int16_t pitch_raw)
 {
     int32_t tilt = (int32_t)pitch_raw;
-    st_p->stepped = true;
+    if (st_p->steps_pending < UINT8_MAX) {
+        st_p->steps_pending++;
+    }
     if (tilt < 0) {
         tilt = -tilt; /* int32: no overflow even for INT16_MIN */
     }
@@ -66,8 +68,10 @@ mode_transition_t mode_on_step(mode_state *st_p, int16_t pitch_raw)
 
 mode_transition_t mode_on_tick(mode_state *st_p)
 {
-    bool stepped = st_p->stepped;
-    st_p->stepped = false;
+    bool stepped = st_p->steps_pending > 0u;
+    if (stepped) {
+        st_p->steps_pending--;
+    }
     if (st_p->mode != FW_MODE_RUN) {
         /* Torque is already zero outside RUN: nothing to guard. */
         st_p->missed_periods = 0u;
@@ -84,4 +88,9 @@ mode_transition_t mode_on_tick(mode_state *st_p)
         return mode_fault(st_p, FW_FAULT_WATCHDOG);
     }
     return MODE_TR_NONE;
+}
+
+void mode_on_clock_done(mode_state *st_p)
+{
+    st_p->steps_pending = 0u;
 }

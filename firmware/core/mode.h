@@ -62,7 +62,7 @@ typedef struct {
     fw_mode_t mode;
     fw_fault_t fault;       /* FW_FAULT_NONE unless mode is FAULT */
     uint8_t missed_periods; /* consecutive ticks in RUN without a control step */
-    bool stepped;           /* a control step ran since the last tick */
+    uint8_t steps_pending;  /* control steps since the last clock event (saturating): each credits one period */
 } mode_state;
 
 void mode_init(mode_state *st_p);
@@ -70,8 +70,13 @@ void mode_init(mode_state *st_p);
 mode_transition_t mode_on_request(mode_state *st_p, uint8_t request);
 /* A complete valid sensor set arrived: feeds the watchdog, checks the tilt limit in RUN. */
 mode_transition_t mode_on_step(mode_state *st_p, int16_t pitch_raw);
-/* One control period of the port's clock elapsed: the watchdog. */
+/* One control period of the clock elapsed: the watchdog. A period is missed unless a control step
+ * since the last clock event is left to credit it; one clock event (the port's timer: one period; a
+ * SimClock frame: every period it reports) credits each step to at most one period, earliest first. */
 mode_transition_t mode_on_tick(mode_state *st_p);
+/* The clock event's periods are all told: steps beyond them credit nothing (two sets in one period
+ * of the port's timer still count as one, so the watchdog never banks a period). */
+void mode_on_clock_done(mode_state *st_p);
 /* Latch a fault (from any mode; in FAULT the first code stays). */
 mode_transition_t mode_fault(mode_state *st_p, fw_fault_t fault);
 

@@ -994,6 +994,22 @@ static void test_sim_clock_runs_every_period_it_reports(void)
     CHECK(out.frame[1].id == TWMR_FW_STATUS_FRAME_ID);
 }
 
+static void test_a_lost_sim_clock_frame_costs_no_period(void)
+{
+    start_running_on_can_clock(); /* set 0 */
+    clock_at(1u);
+    send_set(1u);
+    clock_counter = proto_next_counter(clock_counter); /* SimClock(2) lost */
+    send_set(2u);
+    clock_at(3u); /* periods 1 and 2, each with its set: both credited */
+    CHECK(fw.mode.mode == FW_MODE_RUN && fw.mode.missed_periods == 0u);
+    send_set(3u);
+    send_set(4u); /* two sets in one period ... */
+    clock_at(4u);
+    clock_at(5u); /* ... credit only the one period of their clock event: period 4 is missed */
+    CHECK(fw.mode.missed_periods == 1u);
+}
+
 static void test_sim_clock_heartbeat_once_per_frame(void)
 {
     unsigned i, status = 0u;
@@ -1089,6 +1105,7 @@ static const test_case TESTS[] = {
     {"skipped_counter_is_rejected_and_resynchronises", test_skipped_counter_is_rejected_and_resynchronises},
     {"counter_window_accepts_a_jump_up_to_max_delta_as_loss", test_counter_window_accepts_a_jump_up_to_max_delta_as_loss},
     {"one_lost_frame_costs_one_set", test_one_lost_frame_costs_one_set},
+    {"a_lost_sim_clock_frame_costs_no_period", test_a_lost_sim_clock_frame_costs_no_period},
     {"wheel_right_closes_a_set_with_the_previous_imu", test_wheel_right_closes_a_set_with_the_previous_imu},
     {"a_value_older_than_the_max_age_completes_no_set", test_a_value_older_than_the_max_age_completes_no_set},
     {"the_firmware_clock_ages_a_value_too", test_the_firmware_clock_ages_a_value_too},

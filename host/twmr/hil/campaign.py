@@ -275,15 +275,16 @@ def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 
     scen = scenario(scen_name)
     stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
     t0 = time.monotonic()
+    firmware: Any = None
     try:
-        firmware: Any
         if target == "inproc":
             from twmr.hil.inprocfw import INTERFACE, InProcessEndpoint
 
             df, lib = _inproc_setup(ts_ms, scen_name)
             firmware = InProcessEndpoint(lib)
-            # Every answer is on the wire before the host waits: a short wait only bounds a missing frame.
-            where = {"interface": INTERFACE, "channel": firmware.channel, "timeout_s": 0.05}
+            # Every answer is on the wire before the host waits, so the wait only bounds a missing frame; it
+            # must still outlast a preemption of this process (the loop checks its deadline before receiving).
+            where = {"interface": INTERFACE, "channel": firmware.channel, "timeout_s": 1.0}
         else:
             df, _, firmware = _cell_setup(ts_ms, scen_name)
             where = {"channel": channel, "timeout_s": 2.0}
@@ -298,6 +299,9 @@ def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 
         cell.steps = res.steps
     except HilError as exc:
         cell.error = str(exc)
+    finally:
+        if target == "inproc" and firmware is not None:
+            firmware.close()
     cell.wall_s = time.monotonic() - t0
     return cell
 

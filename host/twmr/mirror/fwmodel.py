@@ -135,7 +135,7 @@ class FirmwareModel:
         self.mode = proto_mod.Mode.IDLE
         self.fault = proto_mod.Fault.NONE
         self.missed_periods = 0
-        self.stepped = False
+        self.steps_pending = 0  # mode_state.steps_pending: steps since the last clock event
         self.twin.reset()
         self.steps_done = 0
         self.saturation_count = 0
@@ -244,7 +244,9 @@ class FirmwareModel:
         return True
 
     def _tick_mode(self) -> bool:
-        stepped, self.stepped = self.stepped, False
+        stepped = self.steps_pending > 0
+        if stepped:
+            self.steps_pending -= 1
         if self.mode != proto_mod.Mode.RUN:
             self.missed_periods = 0
             return False
@@ -331,7 +333,7 @@ class FirmwareModel:
         step = self.steps_done & 0xFFFF
         self.steps_done += 1
         pitch = self.pending[0]
-        self.stepped = True
+        self.steps_pending = min(self.steps_pending + 1, 255)
         if self.mode == proto_mod.Mode.RUN and abs(pitch) > TILT_LIMIT_RAW:
             self._fault(proto_mod.Fault.TILT_LIMIT)
         tl = tr = s1 = s2 = 0
@@ -359,7 +361,7 @@ class FirmwareModel:
             req = self._request
             tx.identity = req == proto_mod.ModeRequest.IDENTIFY
             if req == proto_mod.ModeRequest.ENABLE and self.mode == proto_mod.Mode.IDLE:
-                self.mode, self.missed_periods, self.stepped = proto_mod.Mode.RUN, 0, False
+                self.mode, self.missed_periods, self.steps_pending = proto_mod.Mode.RUN, 0, 0
                 self.twin.reset()
                 tx.status = True
             elif req == proto_mod.ModeRequest.DISABLE and self.mode == proto_mod.Mode.RUN:
@@ -373,6 +375,8 @@ class FirmwareModel:
             self.clock_frames += 1
             for _ in range(self._ticks):
                 self._tick_into(tx)
+            if self._ticks:
+                self.steps_pending = 0  # mode_on_clock_done
         return self._flush(tx)
 
     def on_boot(self) -> list[Sent]:
@@ -384,6 +388,7 @@ class FirmwareModel:
         """``fw_on_tick``: one period of the port's own clock."""
         tx = _Tx()
         self._tick_into(tx)
+        self.steps_pending = 0  # mode_on_clock_done
         return self._flush(tx)
 
     def on_clock_lost(self) -> list[Sent]:
