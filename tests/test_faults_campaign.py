@@ -58,5 +58,7 @@ def test_every_frame_kind_has_its_drop_search_and_the_table_names_the_first_fail
     md = faults.limits_table([lim], {5.0: (50.0, 55.0)})
     assert "| 5 | case3-matched | drop: sensors | 3 % | 4 % | seed 4: WATCHDOG | 1 |" in md
     assert "| 50 ms | 55 ms |" in md
-    row = {"seed": 4, "ts_ms": 5.0, "steps": 61, "fault": "WATCHDOG", "balance_held": False, "mismatches": 0}
-    assert faults.cell_failure(row) == "seed 4: WATCHDOG at t = 0.305 s"
+    row = {"seed": 4, "ts_ms": 5.0, "steps": 71, "fault": "WATCHDOG", "fault_t_s": 0.3, "balance_held": False,
+           "mismatches": 0}  # fmt: skip
+    assert faults.cell_failure(row) == "seed 4: WATCHDOG at t = 0.300 s"
+    assert faults.cell_failure({**row, "fault": None, "fault_t_s": None}) == "seed 4: lost balance at t = 0.355 s"

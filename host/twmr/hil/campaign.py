@@ -199,6 +199,7 @@ class Cell:
             "mismatches": self.mismatches,
             "fault": r.get("fault_code"),
             "time_to_fault_ms": None if r.get("time_to_fault_s") is None else round(r["time_to_fault_s"] * 1e3, 3),
+            "fault_t_s": r.get("fault_t_s"),
             "restart_detected": len(r.get("restarts_detected") or ()) >= len(r.get("restarts") or ()) > 0,
             "balance_held": r.get("balance_held", False),
             "max_tilt_rad": r.get("max_tilt_rad"),
@@ -354,8 +355,10 @@ def cell_failure(r: dict[str, Any]) -> str | None:
         return f"seed {r['seed']}: {r['error']}"
     if r.get("mismatches"):
         return f"seed {r['seed']}: {r['mismatches']} frames differ from the model"
-    ts = float(r["ts_ms"]) * 1e-3
-    at = f"t = {int(r['steps']) * ts:.3f} s" if r.get("steps") else "the start"
+    if r.get("fault_t_s") is not None:
+        at = f"t = {float(r['fault_t_s']):.3f} s"
+    else:  # no FAULT: the run ended (a fall) after its last step
+        at = f"t = {int(r['steps']) * float(r['ts_ms']) * 1e-3:.3f} s" if r.get("steps") else "the start"
     return f"seed {r['seed']}: {r['fault'] or 'lost balance'} at {at}"
 
 
