@@ -21,6 +21,7 @@ from twmr.mirror.twin import TwinController
 from twmr.sim.plant import plant
 from twmr.sim.sampled import simulate_sampled
 from twmr.sim.scenarios import scenario
+from twmr.sim.sensors import RawInput
 from twmr.wire import protocol as proto_mod
 
 SCEN = "case3-matched"
@@ -52,10 +53,12 @@ def test_four_lost_sets_in_a_row_still_latch_the_watchdog_at_20_ms() -> None:
 
 
 def test_a_lost_imu_frame_costs_no_period_and_n_more_still_latch() -> None:
-    # 4 Imu frames in a row lost: under the strict rule 4 missed periods (WATCHDOG); with
-    # PROTO_SIGNAL_MAX_AGE = 1 the first set completes with the previous Imu, 3 periods are held.
+    # 3 Imu frames in a row lost, then the WheelLeft of the next period: under the strict rule 4 missed
+    # periods in a row (WATCHDOG); with PROTO_SIGNAL_MAX_AGE = 1 the first and the last of those sets
+    # complete with a value one period old, 2 periods are held.
     assert SIGNAL_MAX_AGE == 1
-    res = _run(1.0, faults="burst[imu]=4@0.5s", seed=1)
+    res = _run(1.0, faults="burst[imu]=3@0.5s,burst[wheel_left]=1@0.515s", seed=1)
+    assert res.faults["injector"]["dropped"] == 4
     assert res.faults["fault_code"] is None and res.faults["balance_held"] and res.mismatches == 0
     # One more: 4 periods without a fresh-enough Imu, the watchdog latches one period after the strict rule.
     res = _run(1.0, faults="burst[imu]=5@0.5s", seed=1)
@@ -77,7 +80,7 @@ def test_the_model_completes_a_set_with_a_value_one_period_old_only() -> None:
     m = FirmwareModel(fx, clock_can=False)
     codec = proto_mod.protocol()
     raw = simulate_sampled(plant("table-5.1"), scenario(SCEN), TwinController(fx), 0.005, duration_s=0.05).raw
-    frames = [codec.encode_input(k % 15, tuple(map(int, raw[k]))) for k in range(4)]  # type: ignore[arg-type]
+    frames = [codec.encode_input(k % 15, RawInput(*map(int, raw[k]))) for k in range(4)]
     for fid, data in zip(proto_mod.SENSOR_IDS, frames[0], strict=True):
         m.on_frame(fid, data)
     assert m.steps_done == 1
