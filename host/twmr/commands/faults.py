@@ -97,7 +97,8 @@ def _report_text(report: dict) -> str:
     lines = []
     if report["cells"]:
         lines.append(f"fault campaign ({len(report['cells'])} runs, {report['duration_s']:g} s each, "
-                     f"seed {report['seed']}, sanitizer firmware):")  # fmt: skip
+                     f"seed {report['seed']}, " + ("the in-process core):" if report.get("target") == "inproc"
+                                                   else "sanitizer firmware):"))  # fmt: skip
         lines.append(report["markdown"])
     if report.get("limits_markdown"):
         lines += ["", "limits of balance:", report["limits_markdown"]]
@@ -238,6 +239,7 @@ def _run_here(args: argparse.Namespace, matrix: list[tuple[str, str, str]], scen
         "cells": [c.row() for c in cells],
         "markdown": faults.markdown_table(cells) if cells else "",
         "problems": faults.verdict(cells),
+        "target": "inproc" if args.target == "inproc" else "guest",
     }
     if args.limits:
         lim_report = _search(args, scenarios, ts_list, duration)
