@@ -388,6 +388,7 @@ static void fw_odrive_tick(fw_state *st_p, fw_pending_tx *tx_p)
  * most once, like a single fw_on_tick. */
 static void fw_tick_into(fw_state *st_p, fw_pending_tx *tx_p)
 {
+    proto_on_period(&st_p->proto); /* the sensor values' age (freshness) by the firmware's own clock */
     if (mode_on_tick(&st_p->mode) == MODE_TR_FAULTED) {
         fw_zero_torque(st_p, tx_p);
         tx_p->status = true;
@@ -570,6 +571,9 @@ void fw_on_frame(fw_state *st_p, const can_frame_t *in_p, fw_out_frames *out_p)
         for (i = 0u; i < ev.clock_ticks; i++) {
             fw_tick_into(st_p, &tx);
         }
+        if (ev.clock_ticks > 0u) {
+            mode_on_clock_done(&st_p->mode);
+        }
         break;
     }
     case PROTO_EV_REJECTED:
@@ -597,6 +601,7 @@ void fw_on_tick(fw_state *st_p, fw_out_frames *out_p)
     out_p->count = 0u;
     fw_pending_clear(&tx);
     fw_tick_into(st_p, &tx);
+    mode_on_clock_done(&st_p->mode);
     fw_flush(st_p, &tx, out_p);
 }
 

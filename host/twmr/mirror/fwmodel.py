@@ -39,6 +39,7 @@ from twmr.mirror.fwconst import (
     S_WIRE_FRAC,
     S_WIRE_MAX,
     SET_COMPLETE_MASK,
+    SIGNAL_MAX_AGE,
     TILT_LIMIT_RAW,
     UNSOLICITED,
     WATCHDOG_PERIODS,
@@ -224,6 +225,10 @@ class FirmwareModel:
         self.pending_mask = 0
         self.pending_counter = 0
         self.pending = [0] * 7  # pitch, rate, yaw, enc_l, enc_r, speed_l, speed_r
+        self.fresh_mask = 0  # proto_state.fresh_*: the last valid value of each sensor message (freshness)
+        self.fresh_counter = [0, 0, 0]
+        self.fresh_age = [0, 0, 0]
+        self.stale_sets = 0
         self.position_ref_raw = 0
         self.heading_ref_raw = 0
         self.clock_seen = False
@@ -231,7 +236,7 @@ class FirmwareModel:
         self.mode = proto_mod.Mode.IDLE
         self.fault = proto_mod.Fault.NONE
         self.missed_periods = 0
-        self.stepped = False
+        self.steps_pending = 0  # mode_state.steps_pending: steps since the last clock event
         self.twin.reset()
         self.steps_done = 0
         self.saturation_count = 0
@@ -315,6 +320,7 @@ class FirmwareModel:
             ok = vals[0] != _INT32_MIN and vals[1] != _INT16_MIN
             slots, bit = ((3, 5) if rx == 2 else (4, 6)), (0x02 if rx == 2 else 0x04)
         if not ok:
+            self.fresh_mask &= ~bit
             self.pending_counter = counter
             self.pending_mask |= 0x80
             return self._reject(OUT_OF_RANGE)
@@ -322,10 +328,27 @@ class FirmwareModel:
             self.pending[slot] = v
         self.pending_counter = counter
         self.pending_mask |= bit
+        i = bit.bit_length() - 1
+        self.fresh_mask |= bit
+        self.fresh_counter[i], self.fresh_age[i] = counter, 0
         if self.pending_mask != SET_COMPLETE_MASK:
-            return Verdict("sensor")
+            if rx != 3 or not self._complete_with_fresh(counter):
+                return Verdict("sensor")
+            self.stale_sets += 1
         self.pending_mask = 0
         return Verdict("step")
+
+    def _complete_with_fresh(self, counter: int) -> bool:
+        """``proto_complete_with_fresh``: the missing messages of the set closed by WheelRight, fresh enough."""
+        if self.pending_mask & 0x80:
+            return False
+        for i, bit in enumerate((0x01, 0x02, 0x04)):
+            if self.pending_mask & bit:
+                continue
+            age = e2e.counter_delta(self.fresh_counter[i], counter)
+            if not self.fresh_mask & bit or age == 0 or age > SIGNAL_MAX_AGE or self.fresh_age[i] > SIGNAL_MAX_AGE:
+                return False
+        return True
 
     # -------------------------------------------------------------------- mode.c ----
     def _fault(self, fault: proto_mod.Fault) -> bool:
@@ -335,7 +358,9 @@ class FirmwareModel:
         return True
 
     def _tick_mode(self) -> bool:
-        stepped, self.stepped = self.stepped, False
+        stepped = self.steps_pending > 0
+        if stepped:
+            self.steps_pending -= 1
         if self.mode != proto_mod.Mode.RUN:
             self.missed_periods = 0
             return False
@@ -353,6 +378,7 @@ class FirmwareModel:
             tx.axis_state_req = odrive.AxisState.IDLE
 
     def _tick_into(self, tx: _Tx) -> None:
+        self.fresh_age = [min(a + 1, 255) for a in self.fresh_age]  # proto_on_period
         if self._tick_mode():
             self._zero_torque(tx)
             tx.status = True
@@ -437,7 +463,7 @@ class FirmwareModel:
         step = self.steps_done & 0xFFFF
         self.steps_done += 1
         pitch = self.pending[0]
-        self.stepped = True
+        self.steps_pending = min(self.steps_pending + 1, 255)
         tilted = self.mode == proto_mod.Mode.RUN and abs(pitch) > TILT_LIMIT_RAW
         if tilted and self._fault(proto_mod.Fault.TILT_LIMIT) and self.nodes is not None:
             tx.axis_cmds |= AXIS_STATE  # this step's torque is zero already; the drives go to IDLE
@@ -522,7 +548,7 @@ class FirmwareModel:
             req = self._request
             tx.identity = req == proto_mod.ModeRequest.IDENTIFY
             if req == proto_mod.ModeRequest.ENABLE and self.mode == proto_mod.Mode.IDLE:
-                self.mode, self.missed_periods, self.stepped = proto_mod.Mode.RUN, 0, False
+                self.mode, self.missed_periods, self.steps_pending = proto_mod.Mode.RUN, 0, 0
                 self.twin.reset()
                 tx.status = True
                 if self.nodes is not None:  # torque passthrough, then closed loop
@@ -541,6 +567,8 @@ class FirmwareModel:
             self.clock_frames += 1
             for _ in range(self._ticks):
                 self._tick_into(tx)
+            if self._ticks:
+                self.steps_pending = 0  # mode_on_clock_done
         return self._flush(tx)
 
     def on_boot(self) -> list[Sent]:
@@ -552,6 +580,7 @@ class FirmwareModel:
         """``fw_on_tick``: one period of the port's own clock."""
         tx = _Tx()
         self._tick_into(tx)
+        self.steps_pending = 0  # mode_on_clock_done
         return self._flush(tx)
 
     def on_clock_lost(self) -> list[Sent]:

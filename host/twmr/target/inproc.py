@@ -75,6 +75,30 @@ def build(*, quiet: bool = True, cfg_dir: Path | None = None, build_dir: Path | 
     return LIBRARY if build_dir is None else build_dir.resolve() / "inproc" / LIBRARY.name
 
 
+def library_for(df: Any) -> Path:
+    """The shared library of the core built with the constants of design ``df`` (built or brought up to date).
+
+    The committed design is ``build/inproc/libtwmr-fw.so``; any other (another Ts, a scenario variant) gets
+    its constants generated into ``build/config-<hash>/`` (``twmr.target.verify.config_dir``) and its own
+    library in ``build/fw-<hash>/inproc/``, as the Linux firmware does (``twmr.hil.loop.firmware_for``).
+    """
+    from twmr.target import verify as verify
+
+    cfg = verify.config_dir(df)
+    if cfg.resolve() == (REPO_ROOT / "firmware" / "generated").resolve():
+        lib, args = LIBRARY, [str(LIBRARY)]
+    else:
+        out = REPO_ROOT / "build" / f"fw-{df.sha256()[:16]}"
+        lib = out / "inproc" / LIBRARY.name
+        args = [f"BUILD={out}", f"CFG={cfg}", str(lib)]
+    r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc"), *args], capture_output=True,
+                       text=True, check=False)  # fmt: skip
+    if r.returncode != 0:
+        raise HilError(f"building the in-process firmware for design {df.sha256()[:12]} failed: "
+                       f"{r.stderr.strip()[-400:]}")  # fmt: skip
+    return lib
+
+
 class InProcessFirmware:
     """The compiled firmware core as an in-process endpoint (see the module docstring).
 
@@ -240,7 +264,7 @@ def trajectory(steps: int, *, scenario_name: str = "case3-matched") -> list[Any]
     return [RawInput(*map(int, row)) for row in res.raw]
 
 
-def _reaches_core(msg: Any) -> bool:
+def reaches_core(msg: Any) -> bool:
     """The port's receive filter: standard data frames of the robot's ID block (docs/protocol.md, "Bus")."""
     return (not msg.is_extended_id and not msg.is_remote_frame
             and msg.arbitration_id & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE)  # fmt: skip
@@ -364,7 +388,7 @@ def _run_kind(kind: str, spec: str, *, raws: Sequence[Any], faults: int, max_ste
                 msg = fw_bus.recv(timeout=0) if fw_bus is not None else w.msg
                 if msg is None or msg.arbitration_id != w.msg.arbitration_id or bytes(msg.data) != bytes(w.msg.data):
                     raise HilError(f"{kind}: the virtual bus lost or changed a frame at step {k}")
-                if not _reaches_core(msg):
+                if not reaches_core(msg):
                     continue
                 fid, data = msg.arbitration_id, bytes(msg.data)
                 rep.frames += 1
