@@ -1081,7 +1081,7 @@ def run_hil(
         bus = open_transport(interface, channel, log, fast=fast)  # raises before anything is written
     except BaseException:
         if rec is not None:
-            rec.close()
+            rec.discard()  # like the frame log: a run that could not open its bus leaves no recording
         raise
     hl: HilLoop | None = None
     try:
