@@ -211,7 +211,7 @@ def generate_all(df: DesignFile) -> tuple[dict[str, bytes], list[str]]:
 def generate_design(df: DesignFile) -> dict[str, bytes]:
     """The files that depend on the design (not on a DBC alone): the controller, the bus config, the estimator.
 
-    A design's build folder (``twmr.target.verify.config_dir``) holds exactly these; the DBCs' C is the same
+    A design's build folder (``twmr.target.build.config_dir``) holds exactly these; the DBCs' C is the same
     for every design and comes from ``firmware/generated/``.
     """
     from twmr.control import estimator as estimator

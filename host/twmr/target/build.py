@@ -3,7 +3,8 @@
 ``twmr verify``, the tests and anything else that compiles the C core read
 the list and the warning flags here, so that a source added to the core or a
 flag changed reaches every build: the Makefiles include the same file, and
-``hil/fuzz.sh`` asks make for it.
+``hil/fuzz.sh`` asks make for it. ``config_dir`` is the other input of every
+build: the folder holding a design's generated constants.
 """
 
 from __future__ import annotations
@@ -11,6 +12,10 @@ from __future__ import annotations
 import re
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from twmr.control.designfile import DesignFile
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 SOURCES_MK = REPO_ROOT / "firmware" / "sources.mk"
@@ -58,3 +63,18 @@ def warn_flags() -> tuple[str, ...]:
 def sanitize_flags() -> tuple[str, ...]:
     """UBSan + ASan, as the sanitizer builds use them."""
     return tuple(variables()["TWMR_SAN"].split())
+
+
+def config_dir(df: DesignFile) -> Path:
+    """Folder with ``df``'s generated constants (``codegen.generate_design``: controller, bus config, estimator).
+
+    The committed firmware/generated/ if they all match it, else build/verify/config-<hash>/.
+    """
+    from twmr.fixedpoint import codegen as codegen  # only builds of another design pay for the generator
+
+    files = codegen.generate_design(df)
+    if not codegen.drifted(files, codegen.GENERATED_DIR):
+        return codegen.GENERATED_DIR
+    out = REPO_ROOT / "build" / "verify" / f"config-{df.sha256()[:16]}"
+    codegen.write(files, out)
+    return out

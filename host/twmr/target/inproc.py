@@ -61,7 +61,7 @@ FUZZ_PROGRAM_MAX = 1 << 20
 def build(*, quiet: bool = True, cfg_dir: Path | None = None, build_dir: Path | None = None) -> Path:
     """Build the shared library and the sanitizer replay executable (``make -C firmware/inproc``).
 
-    ``cfg_dir``: a design's generated constants (``twmr.target.verify.config_dir``; its ``bus_config.h``
+    ``cfg_dir``: a design's generated constants (``twmr.target.build.config_dir``; its ``bus_config.h``
     picks the profile), built under ``build_dir`` (default ``build/``); returns the library's path.
     """
     args = ["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc")]
@@ -79,12 +79,12 @@ def library_for(df: Any) -> Path:
     """The shared library of the core built with the constants of design ``df`` (built or brought up to date).
 
     The committed design is ``build/inproc/libtwmr-fw.so``; any other (another Ts, a scenario variant) gets
-    its constants generated into ``build/config-<hash>/`` (``twmr.target.verify.config_dir``) and its own
+    its constants generated into ``build/config-<hash>/`` (``twmr.target.build.config_dir``) and its own
     library in ``build/fw-<hash>/inproc/``, as the Linux firmware does (``twmr.hil.loop.firmware_for``).
     """
-    from twmr.target import verify as verify
+    from twmr.target.build import config_dir
 
-    cfg = verify.config_dir(df)
+    cfg = config_dir(df)
     if cfg.resolve() == (REPO_ROOT / "firmware" / "generated").resolve():
         lib, args = LIBRARY, [str(LIBRARY)]
     else:

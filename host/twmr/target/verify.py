@@ -33,6 +33,7 @@ from twmr.sim.sampled import FloatRawController, SampledResult, iae, simulate_sa
 from twmr.sim.scenarios import SCENARIOS, THESIS_SCENARIOS
 from twmr.sim.sensors import RAW_FIELDS, TORQUE_LSB_NM, RawInput
 from twmr.target import build as fwbuild
+from twmr.target.build import config_dir
 
 BUILD_DIR = REPO_ROOT / "build" / "verify"
 CORE_DIR = REPO_ROOT / "firmware" / "core"
@@ -50,19 +51,6 @@ class VerifyError(TwmrError):
     """The harness could not be built or run."""
 
     exit_code = 4
-
-
-def config_dir(df: DesignFile) -> Path:
-    """Folder with ``df``'s generated constants (``codegen.generate_design``: controller, bus config, estimator).
-
-    The committed firmware/generated/ if they all match it, else build/config-<hash>/.
-    """
-    files = codegen.generate_design(df)
-    if not codegen.drifted(files, codegen.GENERATED_DIR):
-        return codegen.GENERATED_DIR
-    out = BUILD_DIR / f"config-{df.sha256()[:16]}"
-    codegen.write(files, out)
-    return out
 
 
 def build_harness(
