@@ -16,10 +16,11 @@ from twmr.commands._common import (
     print_written,
     seed_type,
 )
+from twmr.control.designfile import DesignFile, load_design
 from twmr.errors import UsageError
 from twmr.hil import campaign as faults
 from twmr.hil import guest as guest
-from twmr.wire.faults import FaultSpec
+from twmr.wire.faults import FaultSpec, targets_for
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=(
             "examples:\n"
             "  twmr faults --quick                       # the reduced matrix CI runs (~2 min in the guest)\n"
+            "  twmr faults --quick --design design/odrive.toml --target inproc   # the ODrive bus (~10 s)\n"
             "  twmr faults --json --markdown out/faults.md\n"
             "  twmr faults --scenario case1-rates --specs 'drop=0.02' 'burst=20ms@1s'\n"
             "  twmr faults --limits --no-matrix --duration 10 --jobs 2   # the table of docs/faults.md\n"
@@ -56,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--quick", action="store_true", help="the reduced matrix (one scenario, each kind once, 1.5 s)")
+    p.add_argument("--design", type=Path, metavar="TOML",
+                   help="design file (default design/default.toml); an odrive bus profile's design runs the "
+                   "ODrive matrix (targets imu, encoder, heartbeat, set_input_torque) in-process")  # fmt: skip
     add_scenario_option(p, "scenarios (default: quick 1, full 2)")
     p.add_argument("--specs", nargs="+", metavar="SPEC", help="run these fault specs instead of the matrix")
     p.add_argument("--ts-ms", "--ts", dest="ts", default="5", metavar="MS,...",
@@ -83,13 +88,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _matrix(args: argparse.Namespace) -> list[tuple[str, str, str]]:
+def _matrix(args: argparse.Namespace, df: DesignFile) -> list[tuple[str, str, str]]:
     if args.specs:
         for s in args.specs:
-            FaultSpec.parse(s)
+            FaultSpec.parse(s, targets_for(df.bus))  # a target the bus profile lacks: one line, before any run
         return [(s.split("=")[0].split("[")[0].split("@")[0], "-", s) for s in args.specs]
     if args.no_matrix:
         return []
+    if df.bus.profile == "odrive":
+        return list(faults.ODRIVE_QUICK_MATRIX)  # (one matrix: the full one is the twmr profile's)
     return list(faults.QUICK_MATRIX if args.quick else faults.FULL_MATRIX)
 
 
@@ -122,7 +129,17 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--seeds must be at least 1")
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
-    matrix = _matrix(args)
+    df = load_design(args.design)  # a bad design file: one line, before anything runs
+    if args.design is not None and df.bus.profile == "odrive":
+        if args.target == "guest":
+            raise UsageError("the odrive bus profile's campaign runs in-process (--target inproc): the guest is "
+                             "too slow for its pre-roll")  # fmt: skip
+        if args.limits:
+            raise UsageError("--limits is not built for the odrive bus profile; run its matrix")
+        args.target = "inproc"
+    elif args.design is not None and args.target != "inproc":
+        raise UsageError("--design runs in-process: add --target inproc")
+    matrix = _matrix(args, df)
     if args.markdown is not None:
         check_output_file("--markdown", args.markdown, (".md", ".markdown"))
     # The limits in-process (auto, inproc) run here and now; what is left for the guest goes there.
@@ -231,13 +248,17 @@ def _run_here(args: argparse.Namespace, matrix: list[tuple[str, str, str]], scen
 
     cells = faults.run_matrix(matrix, scenarios, ts_list=ts_list, seed=args.seed, duration_s=duration,
                               channel=args.channel, log_dir=args.logs, progress=progress,
-                              target="inproc" if args.target == "inproc" else "guest")  # fmt: skip
+                              target="inproc" if args.target == "inproc" else "guest",
+                              design=args.design)  # fmt: skip
+    odrive_bus = args.design is not None and load_design(args.design).bus.profile == "odrive"
+    table = faults.odrive_markdown_table if odrive_bus else faults.markdown_table
     report: dict = {
         "duration_s": duration,
         "seed": args.seed,
         "ts_ms": ts_list,
+        "design": str(args.design) if args.design is not None else None,
         "cells": [c.row() for c in cells],
-        "markdown": faults.markdown_table(cells) if cells else "",
+        "markdown": table(cells) if cells else "",
         "problems": faults.verdict(cells),
         "target": "inproc" if args.target == "inproc" else "guest",
     }

@@ -101,6 +101,30 @@ QUICK_MATRIX: tuple[tuple[str, str, str], ...] = (
     ("burst torque", "50 ms", "burst[torque]=50ms@0.5s"),
     ("corrupt torque", "5 %", "corrupt[torque]=0.05:2bits"),
 )
+#: The reduced matrix of the odrive bus profile (in-process): our IMU Sample (E2E), the ODrives' CANSimple
+#: frames (no CRC, no counter: docs/faults.md), and the firmware's Set_Input_Torque on its way to the drives.
+ODRIVE_QUICK_MATRIX: tuple[tuple[str, str, str], ...] = (
+    ("none", "-", "drop=0"),
+    ("drop imu", "2 %", "drop[imu]=0.02"),
+    ("burst imu", "50 ms", "burst[imu]=50ms@0.5s"),
+    ("delay imu", "2 ms", "delay[imu]=2ms"),
+    ("corrupt imu", "5 %", "corrupt[imu]=0.05:2bits"),
+    ("drop encoder", "2 %", "drop[encoder]=0.02"),
+    ("burst encoder", "3 periods", "burst[encoder]=15ms@0.5s"),
+    ("burst encoder", "30 ms", "burst[encoder]=30ms@0.5s"),
+    ("delay encoder", "2 ms", "delay[encoder]=2ms"),
+    ("corrupt encoder", "5 % 1 bit", "corrupt[encoder]=0.05:1bits"),
+    ("corrupt encoder", "5 % 8 bits", "corrupt[encoder]=0.05:8bits"),
+    ("burst heartbeat", "2 beats", "burst[heartbeat]=150ms@0.45s"),
+    ("burst heartbeat", "3 beats", "burst[heartbeat]=250ms@0.45s"),
+    ("delay heartbeat", "2 ms", "delay[heartbeat]=2ms"),
+    ("corrupt heartbeat", "20 % 1 bit", "corrupt[heartbeat]=0.2:1bits"),
+    ("drop torque", "2 %", "drop[set_input_torque]=0.02"),
+    ("burst torque", "45 ms", "burst[set_input_torque]=45ms@0.5s"),
+    ("burst torque", "60 ms", "burst[set_input_torque]=60ms@0.5s"),
+    ("delay torque", "2 ms", "delay[set_input_torque]=2ms"),
+    ("corrupt torque", "5 % 1 bit", "corrupt[set_input_torque]=0.05:1bits"),
+)
 QUICK_SCENARIOS = ("case3-matched",)
 FULL_SCENARIOS = ("case3-matched", "case1-tilt-position")
 #: The grids the limit search bisects (ascending): drop rates per targeted frame, constant delays.
@@ -125,28 +149,34 @@ TARGETS = ("guest", "inproc")
 ZERO_FALSE_ACCEPT_KINDS = ("corrupt", "masq", "dup", "flood", "mixed")
 
 
-def spec_supported(spec: str) -> str | None:
+def quick_matrix(df: DesignFile) -> tuple[tuple[str, str, str], ...]:
+    """The reduced matrix of ``df``'s bus profile."""
+    return ODRIVE_QUICK_MATRIX if df.bus.profile == "odrive" else QUICK_MATRIX
+
+
+def spec_supported(spec: str, df: DesignFile | None = None) -> str | None:
     """None if the fault-spec parser takes ``spec``, else its one-line reason.
 
     The torque-direction items (``drop[torque]=...`` etc.) need the injector to act on the firmware's
     frames too; a parser that rejects ``torque`` for that kind makes the campaign skip the row with the
     reason printed, instead of failing the whole campaign.
     """
-    from twmr.wire.faults import FaultSpec
+    from twmr.wire.faults import FaultSpec, targets_for
 
     try:
-        FaultSpec.parse(spec)
+        FaultSpec.parse(spec, targets_for(df.bus if df is not None else None))
     except UsageError as exc:
         return str(exc)
     return None
 
 
-def runnable(matrix: Sequence[tuple[str, str, str]],
-             skipped: Callable[[str, str], None] | None = None) -> list[tuple[str, str, str]]:  # fmt: skip
-    """The rows of ``matrix`` whose spec parses; ``skipped(spec, reason)`` hears of every other."""
+def runnable(matrix: Sequence[tuple[str, str, str]], skipped: Callable[[str, str], None] | None = None,
+             df: DesignFile | None = None) -> list[tuple[str, str, str]]:  # fmt: skip
+    """The rows of ``matrix`` whose spec parses (for ``df``'s bus profile); ``skipped(spec, reason)`` hears of
+    every other."""
     out = []
     for row in matrix:
-        why = spec_supported(row[2])
+        why = spec_supported(row[2], df)
         if why is None:
             out.append(row)
         elif skipped is not None:
@@ -196,6 +226,8 @@ class Cell:
             "detected": r.get("detected", 0),
             "fw_rejected": sum(fw.values()),
             "false_accepts": r.get("false_accepts", 0),
+            "undetectable": r.get("undetectable", 0),
+            "detected_plausibility": r.get("detected_plausibility", 0),
             "mismatches": self.mismatches,
             "fault": r.get("fault_code"),
             "time_to_fault_ms": None if r.get("time_to_fault_s") is None else round(r["time_to_fault_s"] * 1e3, 3),
@@ -259,19 +291,22 @@ def prepare(ts_list: Sequence[float], scenarios: Sequence[str]) -> dict[tuple[fl
 
 
 @functools.cache
-def _inproc_setup(ts_ms: float, scen_name: str) -> tuple[DesignFile, Path]:
-    """(design, in-process core library) of a scenario at a Ts, once per process."""
+def _inproc_setup(ts_ms: float, scen_name: str, design: Path | None = None) -> tuple[DesignFile, Path]:
+    """(design, in-process core library) of a scenario at a Ts (of ``design``, default the default design),
+    once per process."""
     from twmr.target.inproc import library_for
 
-    df = scenario_design(design_for_ts(ts_ms), scenario(scen_name))
+    df = scenario_design(design_for_ts(ts_ms, load_design(design) if design is not None else None),
+                         scenario(scen_name))  # fmt: skip
     return df, library_for(df)
 
 
 def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 5.0, seed: int = 1,
              duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None,
-             target: str = "guest") -> Cell:  # fmt: skip
+             target: str = "guest", design: Path | None = None) -> Cell:  # fmt: skip
     """One cell: the faulted lockstep run of ``scen_name`` on the sanitizer firmware over vcan (``target="guest"``)
-    or on the in-process core (``"inproc"``: its own in-memory wire, ``channel`` unused)."""
+    or on the in-process core (``"inproc"``: its own in-memory wire, ``channel`` unused). ``design``: the design
+    file (default design/default.toml; another one runs in-process only)."""
     cell = Cell(kind, rate, spec, scen_name, ts_ms, seed)
     scen = scenario(scen_name)
     stem = f"{scen_name}-ts{ts_ms:g}-{_slug(spec)}-s{seed}"
@@ -281,12 +316,15 @@ def run_cell(kind: str, rate: str, spec: str, scen_name: str, *, ts_ms: float = 
         if target == "inproc":
             from twmr.hil.inprocfw import INTERFACE, InProcessEndpoint
 
-            df, lib = _inproc_setup(ts_ms, scen_name)
-            firmware = InProcessEndpoint(lib)
+            df, lib = _inproc_setup(ts_ms, scen_name, design)
+            nodes = (df.bus.left_node_id, df.bus.right_node_id) if df.bus.profile == "odrive" else ()
+            firmware = InProcessEndpoint(lib, nodes=nodes)
             # Every answer is on the wire before the host waits, so the wait only bounds a missing frame; it
             # must still outlast a preemption of this process (the loop checks its deadline before receiving).
             where = {"interface": INTERFACE, "channel": firmware.channel, "timeout_s": 1.0}
         else:
+            if design is not None:
+                raise UsageError("another design file runs its fault campaign in-process (--target inproc)")
             df, _, firmware = _cell_setup(ts_ms, scen_name)
             where = {"channel": channel, "timeout_s": 2.0}
         res = run_hil(
@@ -313,20 +351,21 @@ def _slug(spec: str) -> str:
 
 def run_matrix(matrix: Sequence[tuple[str, str, str]], scenarios: Sequence[str], *, ts_list: Sequence[float] = (5.0,),
                seed: int = 1, duration_s: float = 2.0, channel: str = "vcan0", log_dir: Path | None = None,
-               progress: Callable[[Cell], None] | None = None, target: str = "guest") -> list[Cell]:  # fmt: skip
+               progress: Callable[[Cell], None] | None = None, target: str = "guest",
+               design: Path | None = None) -> list[Cell]:  # fmt: skip
     """Every (matrix row, scenario, Ts) cell; a row whose spec the parser rejects is skipped, its reason printed."""
     import sys
 
     def skipped(spec: str, why: str) -> None:
         print(f"twmr: skipping {spec!r}: {why} (needs the injector on the firmware's frames)", file=sys.stderr)
 
-    matrix = runnable(matrix, skipped)
+    matrix = runnable(matrix, skipped, load_design(design) if design is not None else None)
     cells = []
     for ts_ms in ts_list:
         for name in scenarios:
             for kind, rate, spec in matrix:
                 cell = run_cell(kind, rate, spec, name, ts_ms=ts_ms, seed=seed, duration_s=duration_s,
-                                channel=channel, log_dir=log_dir, target=target)  # fmt: skip
+                                channel=channel, log_dir=log_dir, target=target, design=design)  # fmt: skip
                 cells.append(cell)
                 if progress is not None:
                     progress(cell)
@@ -526,6 +565,23 @@ def markdown_table(cells: Sequence[Cell]) -> str:
             "-" if tilt is None else f"{tilt:.3f}", r["mismatches"] if not c.error else f"error: {c.error}",
             r["torque_rejected_by_host"], r["torque_lost"], r["actuator_timeouts"],
         )  # fmt: skip
+        lines.append("| " + " | ".join(str(v) for v in vals) + " |")
+    return "\n".join(lines)
+
+
+def odrive_markdown_table(cells: Sequence[Cell]) -> str:
+    """The odrive profile's campaign as a Markdown table (docs/faults.md, the CANSimple section)."""
+    head = ("scenario", "fault", "rate", "injected", "built invalid (E2E)", "detected of those",
+            "CANSimple corrupted: float refused", "undetectable by design", "false accepts", "FAULT",
+            "time to FAULT ms", "balance held", "frame mismatches")  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in cells:
+        r = c.row()
+        ttf = r["time_to_fault_ms"]
+        vals = (c.scenario, f"`{c.spec}`" if c.kind != "none" else "none", c.rate, r["injected"], r["must_reject"],
+                r["detected"], r["detected_plausibility"], r["undetectable"], r["false_accepts"], r["fault"] or "-",
+                "-" if ttf is None else f"{ttf:g}", "yes" if r["balance_held"] else "no",
+                r["mismatches"] if not c.error else f"error: {c.error}")  # fmt: skip
         lines.append("| " + " | ".join(str(v) for v in vals) + " |")
     return "\n".join(lines)
 

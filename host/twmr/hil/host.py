@@ -122,6 +122,9 @@ class FaultReport:
     must_reject: int = 0  #: frames built invalid (forged, copies, corrupted) that reached a receiver
     detected: int = 0  #: of those, rejected
     false_accepts: int = 0  #: built-invalid frames accepted, plus firmware counters short of the model's
+    #: CANSimple frames corrupted into values the receiver takes (no E2E: undetectable by design)
+    undetectable: int = 0
+    detected_plausibility: int = 0  #: CANSimple frames corrupted into a float the firmware refuses
     frame_mismatches: int = 0  #: firmware frames differing from the model's (or missing, or unexpected)
     filtered: int = 0  #: frames on the wire outside the robot's ID block (the port's filter drops them)
     torque_frames: int = 0

@@ -48,7 +48,7 @@ class _Wire:
             if p is not sender:
                 p.rx.append(msg)
         ep = self.endpoint
-        if sender is not None and ep is not None and ep.core.running and reaches_core(msg):
+        if sender is not None and ep is not None and ep.core.running and reaches_core(msg, ep.nodes):
             self.from_core(ep.core.send(msg.arbitration_id, bytes(msg.data)))
 
     def from_core(self, frames: list[tuple[int, bytes]]) -> None:
@@ -90,8 +90,10 @@ class InProcessCanBus(can.BusABC):
 class InProcessEndpoint:
     """The C core as a ``twmr.hil.firmware.Firmware`` endpoint on its own in-memory wire (``channel``)."""
 
-    def __init__(self, library: Path | None = None, *, channel: str | None = None) -> None:
+    def __init__(self, library: Path | None = None, *, channel: str | None = None, nodes: tuple[int, ...] = ()) -> None:
         self.core = InProcessFirmware(library, clock_can=True)
+        #: the odrive profile's node IDs, whose CANSimple frames the port's filter passes too
+        self.nodes = nodes
         self.channel = channel or f"twmr-inproc-{next(_channels)}"
         self.name = f"in-process core ({Path(library).name if library else 'libtwmr-fw.so'})"
         self.wire = _wire(self.channel)

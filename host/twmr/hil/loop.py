@@ -81,7 +81,7 @@ from twmr.sim.sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, TORQUE_LSB
 from twmr.wire import e2e as e2e
 from twmr.wire import identity as identity
 from twmr.wire import protocol as proto_mod
-from twmr.wire.faults import FaultLayer, FaultSpec
+from twmr.wire.faults import FaultLayer, FaultSpec, targets_for
 from twmr.wire.transport import Frame, FrameLog, Transport, open_transport
 
 if TYPE_CHECKING:
@@ -279,6 +279,8 @@ class HilLoop:
         self.sim_clock = (mode == "lockstep" and firmware is not None) if sim_clock is None else sim_clock
         self.strict = self.sim_clock
         self.model = FirmwareModel(fx, clock_can=self.sim_clock)
+        #: IDs the fault layer may corrupt that carry no E2E (the odrive profile's CANSimple frames)
+        self._unprotected = bus.spec.table.unprotected if isinstance(bus, FaultLayer) else frozenset()
         self.codec = proto_mod.protocol()
         self.host = HostReceiver()
         self.actuator = Actuator(self.ts)
@@ -421,7 +423,14 @@ class HilLoop:
                     rep.filtered += 1
                 continue
             outs = self.model.on_frame(fid, w.data, extended=w.extended, remote=w.remote)
-            if rep is not None and (w.origin != "own" or (w.corrupted and not w.valid)) and fid not in rx:
+            if rep is not None and w.corrupted and fid in self._unprotected:
+                # CANSimple: no CRC behind CAN's, so a corrupted value is caught only if the conversion refuses
+                # it (NaN, inf, denormal, out of range); the rest is undetectable by design (docs/faults.md)
+                if self.model.last.rejected:
+                    rep.detected_plausibility += 1
+                else:
+                    rep.undetectable += 1
+            elif rep is not None and (w.origin != "own" or (w.corrupted and not w.valid)) and fid not in rx:
                 # Built to be rejected: forged, a copy, or corrupted into an invalid frame (a corruption that
                 # leaves a valid frame, a CRC8 collision or a recomputed CRC, is invisible to E2E by design).
                 rep.must_reject += 1
@@ -516,7 +525,10 @@ class HilLoop:
         """What reaches the host: its checks, then the actuator (torque) and the monitor (status)."""
         fid, data = g.arbitration_id, g.data
         if self.rig is not None and self.rig.on_command(fid, data, g.timestamp):
-            # odrive profile: a command to a simulated axis; the plant gets what the axes apply
+            # odrive profile: a command to a simulated axis; the plant gets what the axes apply. A corrupted
+            # one is taken as sent: the ODrive has no check beyond CAN's CRC (docs/faults.md)
+            if self.report is not None and g.corrupted:
+                self.report.undetectable += 1
             self.actuator.take_nm(g.timestamp, *self.rig.wheel_torques_nm())
             return
         accepted = self.host.accept(fid, data)
@@ -1031,10 +1043,14 @@ def run_hil(
     fx = fixed_point_design(df)
     if isinstance(firmware, Path) and firmware == DEFAULT_FIRMWARE:
         firmware = firmware_for(df)
-    spec = None if faults is None else faults if isinstance(faults, FaultSpec) else FaultSpec.parse(faults)
-    if df.bus.profile == "odrive" and (mode != "lockstep" or firmware is None or spec is not None or sample):
+    table = targets_for(df.bus)
+    spec = None if faults is None else faults if isinstance(faults, FaultSpec) else FaultSpec.parse(faults, table)
+    if spec is not None and spec.table.profile != table.profile:
+        raise UsageError(f"the fault spec was parsed for the {spec.table.profile} bus profile, "
+                         f"the design has {table.profile}")  # fmt: skip
+    if df.bus.profile == "odrive" and (mode != "lockstep" or firmware is None or sample):
         raise UsageError("the odrive bus profile runs in lockstep with a firmware the runner starts, "
-                         "without --faults or --sample (not built yet)")  # fmt: skip
+                         "without --sample (not built yet)")  # fmt: skip
     if spec is not None:
         if mode != "lockstep":
             raise UsageError("faults need --mode lockstep: in real time the firmware's clock makes them unrepeatable")
@@ -1062,7 +1078,9 @@ def run_hil(
     report = None
     if spec is not None:
         report = FaultReport(str(spec), seed)
-        watched = set(proto_mod.SENSOR_IDS) | {proto_mod.SIM_CLOCK_ID}
+        # the sensors and the clock (odrive: the drives' torque commands too, whose loss the ODrive's own
+        # watchdog turns into an axis error the firmware latches)
+        watched = set(table.default) | {proto_mod.SIM_CLOCK_ID} | (table.firmware_sent - {proto_mod.TORQUE_COMMAND_ID})
         firsts = [it.start_s for it in spec.items if it.kind != "restart" and watched & set(it.targets)]
         firsts += [t for t, _ in spec.restarts]
         report.first_fault_t_s = min(firsts) if firsts else None

@@ -44,6 +44,7 @@ from typing import Any
 from twmr.control.designfile import BusConfig
 from twmr.errors import HilError
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
+from twmr.wire import odrive as odrive
 from twmr.wire import protocol as proto_mod
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -264,10 +265,13 @@ def trajectory(steps: int, *, scenario_name: str = "case3-matched") -> list[Any]
     return [RawInput(*map(int, row)) for row in res.raw]
 
 
-def reaches_core(msg: Any) -> bool:
-    """The port's receive filter: standard data frames of the robot's ID block (docs/protocol.md, "Bus")."""
-    return (not msg.is_extended_id and not msg.is_remote_frame
-            and msg.arbitration_id & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE)  # fmt: skip
+def reaches_core(msg: Any, nodes: tuple[int, ...] = ()) -> bool:
+    """The port's receive filter: standard data frames of the robot's ID block (docs/protocol.md, "Bus"), and on
+    the odrive profile those of the ODrive ``nodes`` (CANSimple: ``node_id << 5 | cmd_id``)."""
+    if msg.is_extended_id or msg.is_remote_frame:
+        return False
+    fid = msg.arbitration_id
+    return fid & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE or (fid >> odrive.CMD_ID_BITS) in nodes
 
 
 class _Program:

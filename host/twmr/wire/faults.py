@@ -93,6 +93,8 @@ TARGETS: dict[str, tuple[int, ...]] = {
     "all": (*proto_mod.SENSOR_IDS, proto_mod.HOST_COMMAND_ID, proto_mod.SIM_CLOCK_ID),
 }
 DEFAULT_TARGETS = proto_mod.SENSOR_IDS
+#: Frames the firmware sends that a spec may target (inbound: on their way to the host), per profile.
+FIRMWARE_SENT_TWMR = frozenset({proto_mod.TORQUE_COMMAND_ID})
 MASQ_MODES = ("repeat", "skip", "dataid")
 #: Bit time of a worst-case 8-byte standard frame (docs/protocol.md, "Bus load") at 1 Mbit/s.
 FRAME_TIME_S = proto_mod.worst_case_frame_bits() / 1e6
@@ -166,28 +168,80 @@ def _window(item: str, text: str) -> tuple[float, float]:
     return t0, t1
 
 
-def _targets(item: str, text: str | None, kind: str) -> tuple[int, ...]:
+@dataclass(frozen=True)
+class TargetTable:
+    """The target names a bus profile has: the IDs each stands for, the default, the firmware's own frames
+    (acted on inbound) and the IDs without E2E (CANSimple: nothing to forge a valid-looking frame against)."""
+
+    profile: str
+    names: dict[str, tuple[int, ...]]
+    default: tuple[int, ...]
+    firmware_sent: frozenset[int]
+    unprotected: frozenset[int] = frozenset()
+
+
+TWMR_TARGETS = TargetTable("twmr", TARGETS, DEFAULT_TARGETS, FIRMWARE_SENT_TWMR)
+
+
+def odrive_targets(left_node_id: int, right_node_id: int) -> TargetTable:
+    """The odrive profile's targets: our IMU Sample (E2E) and the two axes' CANSimple frames (no E2E).
+
+    ``encoder`` and ``heartbeat`` are the axes' cyclic frames (the simulated ODrives send them: outbound);
+    ``set_input_torque`` the firmware's torque commands to both axes, on their way to the ODrives (inbound).
+    """
+    from twmr.wire import imuframe, odrive  # (imuframe loads imu.dbc: only on this profile)
+
+    def both(cmd: int) -> tuple[int, ...]:
+        return tuple(odrive.frame_id(n, cmd) for n in (left_node_id, right_node_id))
+
+    imu, enc, hb = (imuframe.IMU_SAMPLE_ID,), both(odrive.GET_ENCODER_ESTIMATES), both(odrive.HEARTBEAT)
+    torque = both(odrive.SET_INPUT_TORQUE)
+    sensors = (*imu, *enc, *hb)
+    names = {
+        "imu": imu, "encoder": enc, "heartbeat": hb, "sensors": sensors,
+        "command": (proto_mod.HOST_COMMAND_ID,), "clock": (proto_mod.SIM_CLOCK_ID,),
+        "set_input_torque": torque, "all": (*sensors, proto_mod.HOST_COMMAND_ID, proto_mod.SIM_CLOCK_ID),
+    }  # fmt: skip
+    return TargetTable("odrive", names, sensors, frozenset(torque), frozenset((*enc, *hb, *torque)))
+
+
+def targets_for(bus: Any | None) -> TargetTable:
+    """The target table of a design's ``[bus]`` (``BusConfig``; None: the twmr profile)."""
+    if bus is None or bus.profile == "twmr":
+        return TWMR_TARGETS
+    return odrive_targets(bus.left_node_id, bus.right_node_id)
+
+
+def _targets(item: str, text: str | None, kind: str, table: TargetTable) -> tuple[int, ...]:
     if text is None:
-        return DEFAULT_TARGETS
-    ids: list[int] = []
-    for name in text.split("+"):
-        name = name.strip()
-        if name not in TARGETS:
-            raise _err(item, f"unknown target {name!r}; known: {', '.join(TARGETS)}")
-        ids += [i for i in TARGETS[name] if i not in ids]
-    if kind not in TORQUE_KINDS and proto_mod.TORQUE_COMMAND_ID in ids:
-        raise _err(item, f"target 'torque' (frames the firmware sends) takes {', '.join(TORQUE_KINDS)}")
+        ids = list(table.default)
+    else:
+        ids = []
+        for name in text.split("+"):
+            name = name.strip()
+            if name not in table.names:
+                raise _err(item, f"unknown target {name!r} on the {table.profile} bus profile; "
+                                 f"known: {', '.join(table.names)}")  # fmt: skip
+            ids += [i for i in table.names[name] if i not in ids]
+    if kind not in TORQUE_KINDS and table.firmware_sent & set(ids):
+        name = next(n for n, v in table.names.items() if set(v) <= table.firmware_sent)
+        raise _err(item, f"target {name!r} (frames the firmware sends) takes {', '.join(TORQUE_KINDS)}")
+    if kind in ("masq", "flood") and table.unprotected & set(ids):
+        raise _err(item, f"{kind} forges E2E frames; CANSimple frames have no E2E (a forged one is "
+                         "undetectable by design, docs/faults.md)")  # fmt: skip
+    if kind == "masq" and table.profile != "twmr" and table.firmware_sent & set(ids):
+        raise _err(item, "masq of the firmware's frames is not built on this bus profile")
     return tuple(ids)
 
 
-def _parse_item(item: str) -> FaultItem:
+def _parse_item(item: str, table: TargetTable = TWMR_TARGETS) -> FaultItem:
     m = _ITEM_RE.match(item)
     if not m:
         raise _err(item, "expected KIND[TARGETS]=ARGS@WHEN, e.g. drop=0.05 or burst=10@2s")
     kind, args, when = m.group("kind"), m.group("args"), m.group("when")
     if kind not in KINDS:
         raise _err(item, f"unknown fault {kind!r}; known: {', '.join(KINDS)}")
-    targets = _targets(item, m.group("targets"), kind)
+    targets = _targets(item, m.group("targets"), kind, table)
     base: dict[str, Any] = {"kind": kind, "text": item, "targets": targets}
     if kind == "restart":
         if args is not None or m.group("targets") is not None:
@@ -278,10 +332,18 @@ class FaultSpec:
     """A parsed, validated fault spec: ``FaultSpec.parse("drop=0.05,burst=10@2s")``."""
 
     items: tuple[FaultItem, ...]
+    #: The bus profile's targets it was parsed against.
+    table: TargetTable = TWMR_TARGETS
+
+    @property
+    def inbound_ids(self) -> frozenset[int]:
+        """The firmware's frames its items may act on inbound (on their way to the host or the drives)."""
+        return self.table.firmware_sent
 
     @classmethod
-    def parse(cls, text: str) -> FaultSpec:
-        """Parse ``text``; raise ``FaultSpecError`` (one line) naming the first bad item."""
+    def parse(cls, text: str, table: TargetTable = TWMR_TARGETS) -> FaultSpec:
+        """Parse ``text`` against a profile's targets (``targets_for``); raise ``FaultSpecError`` (one line)
+        naming the first bad item."""
         if not text or not text.strip():
             raise FaultSpecError("empty fault spec: give items like drop=0.05,burst=10@2s")
         items = []
@@ -289,8 +351,8 @@ class FaultSpec:
             item = raw.strip()
             if not item:
                 raise FaultSpecError(f"fault spec {text!r} has an empty item (two commas?)")
-            items.append(_parse_item(item))
-        return cls(tuple(items))
+            items.append(_parse_item(item, table))
+        return cls(tuple(items), table)
 
     def __str__(self) -> str:
         return ",".join(i.text for i in self.items)
@@ -574,7 +636,7 @@ class FaultBus(can.BusABC):
         # 2. corruption
         out = data
         for i, it in items:
-            if it.kind == "corrupt" and self._targeted(it, msg, now) and len(out) == 8 and self._rng[i].random() < it.p:
+            if it.kind == "corrupt" and self._targeted(it, msg, now) and out and self._rng[i].random() < it.p:
                 out = self._corrupt(it, self._rng[i], msg, seq, out)
         sent = _copy(msg, out) if out != data else _copy(msg)
         # 3. timing: delay, starvation by a flood, reordering
@@ -630,7 +692,7 @@ class FaultBus(can.BusABC):
 
     def _corrupt(self, it: FaultItem, rng: random.Random, msg: can.Message, seq: int, data: bytes) -> bytes:
         lo = 8 if it.recompute_crc else 0
-        bits = sorted(rng.sample(range(lo, 64), it.bits))
+        bits = sorted(rng.sample(range(lo, 8 * len(data)), min(it.bits, 8 * len(data) - lo)))
         b = bytearray(data)
         for bit in bits:
             b[bit // 8] ^= 1 << (bit % 8)
@@ -838,9 +900,11 @@ class FaultLayer(Transport):
         self.bus = FaultBus(_TransportBus(inner, self._set_stamp), self.spec, seed=seed, clock=clock,
                             rogue=_TransportBus(rogue, self._set_stamp) if rogue is not None else None)  # fmt: skip
         tid = proto_mod.TORQUE_COMMAND_ID
-        items = tuple(i for i in self.spec.items if i.kind in INBOUND_KINDS and tid in i.targets)
+        inbound_ids = self.spec.inbound_ids
+        items = tuple(i for i in self.spec.items if i.kind in INBOUND_KINDS and inbound_ids & set(i.targets))
         self._rx_now = 0.0
-        self.inbound_bus = (FaultBus(_Sink(), FaultSpec(items), seed=seed, clock=lambda: self._rx_now)
+        self.inbound_bus = (FaultBus(_Sink(), FaultSpec(items, self.spec.table), seed=seed,
+                                     clock=lambda: self._rx_now)
                             if items else None)  # fmt: skip
         # The fast path: frames of IDs no outbound item can touch skip python-can entirely (and receiving
         # does too unless a rogue node answers firmware frames), with the same accounting.
@@ -911,7 +975,7 @@ class FaultLayer(Transport):
 
     def inbound(self, frame: Frame) -> list[Frame]:
         ib = self.inbound_bus
-        if ib is None or frame.arbitration_id != proto_mod.TORQUE_COMMAND_ID:
+        if ib is None or frame.arbitration_id not in self.spec.inbound_ids:
             return [frame]
         self._rx_now = frame.timestamp
         ib.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
