@@ -63,9 +63,13 @@ def test_cansimple_corruption_is_caught_only_as_a_refused_float(quick: dict) -> 
 
 def test_lost_cansimple_streams_latch_the_watchdogs(quick: dict) -> None:
     assert quick["drop[encoder]=0.02"]["balance_held"]
-    assert quick["burst[encoder]=30ms@0.5s"]["fault"] == "NODE_STALE"
-    assert quick["burst[heartbeat]=150ms@0.45s"]["balance_held"]  # two heartbeats lost: ridden through
-    assert quick["burst[heartbeat]=250ms@0.45s"]["fault"] == "NODE_STALE"
+    # 3 periods without an axis' estimates are ridden through, 4 latch (as the sensor watchdog, N = 4)
+    assert quick["burst[encoder]=15ms@0.5s"]["balance_held"]
+    c = quick["burst[encoder]=30ms@0.5s"]
+    assert c["fault"] == "NODE_STALE" and c["time_to_fault_ms"] == 20.0
+    # two heartbeats lost per axis (a 300 ms gap, FW_ODRIVE_HEARTBEAT_STALE_TICKS): ridden through; three latch
+    assert quick["burst[heartbeat]=250ms@0.45s"]["balance_held"]
+    assert quick["burst[heartbeat]=350ms@0.45s"]["fault"] == "NODE_STALE"
     # Set_Input_Torque lost longer than the ODrive's watchdog (50 ms): the axis goes idle with an error
     assert quick["burst[set_input_torque]=45ms@0.5s"]["balance_held"]
     assert quick["burst[set_input_torque]=60ms@0.5s"]["fault"] == "AXIS_ERROR"

@@ -160,12 +160,13 @@ def test_a_stale_encoder_stream_latches_node_stale_after_four_periods(library: P
     p = Pair(library, design)
     p.step(0)
     p.command(proto_mod.ModeRequest.ENABLE)
-    for k in range(1, 4):
+    for k in range(1, 5):  # at tick 4, periods 1..3 have passed without the right axis' estimates: ridden through
         p.clock(k)
         p.encoder(0, 0, 0)  # the right axis stays silent
         p.imu(0, 0, 0)
         assert p.model.mode == proto_mod.Mode.RUN, k
-    p.clock(4)
+        assert p.fw.summary()["mode"] == proto_mod.Mode.RUN, k
+    p.clock(5)  # the 4th whole period without one has passed: as the sensor watchdog, FAULT at the 4th
     p.encoder(0, 0, 0)
     p.imu(0, 0, 0)
     assert p.model.mode == proto_mod.Mode.FAULT

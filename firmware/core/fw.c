@@ -368,13 +368,15 @@ static void fw_odrive_tick(fw_state *st_p, fw_pending_tx *tx_p)
     bool stale = false;
     for (a = 0u; a < FW_AXES; a++) {
         fw_axis *ax_p = &st_p->axis[a];
-        if (ax_p->enc_age < FW_ODRIVE_ENC_STALE_TICKS) {
+        /* Stale when this many whole periods passed without one (as the sensor watchdog: N - 1
+         * missed periods are ridden through); the age saturates one past the limit. */
+        if (ax_p->enc_age <= FW_ODRIVE_ENC_STALE_TICKS) {
             ax_p->enc_age++;
         }
-        if (ax_p->hb_age < FW_ODRIVE_HEARTBEAT_STALE_TICKS) {
+        if (ax_p->hb_age <= FW_ODRIVE_HEARTBEAT_STALE_TICKS) {
             ax_p->hb_age++;
         }
-        stale = stale || ax_p->enc_age >= FW_ODRIVE_ENC_STALE_TICKS || ax_p->hb_age >= FW_ODRIVE_HEARTBEAT_STALE_TICKS;
+        stale = stale || ax_p->enc_age > FW_ODRIVE_ENC_STALE_TICKS || ax_p->hb_age > FW_ODRIVE_HEARTBEAT_STALE_TICKS;
     }
     if (stale && st_p->mode.mode == FW_MODE_RUN) {
         fw_latch(st_p, FW_FAULT_NODE_STALE, tx_p);

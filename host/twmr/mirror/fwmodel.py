@@ -385,9 +385,10 @@ class FirmwareModel:
         if self.nodes is not None:  # fw_odrive_tick: the freshness watchdog of each axis
             stale = False
             for ax in self.nodes.axes:
-                ax.enc_age = min(ax.enc_age + 1, ODRIVE_ENC_STALE_TICKS)
-                ax.hb_age = min(ax.hb_age + 1, ODRIVE_HEARTBEAT_STALE_TICKS)
-                stale = stale or ax.enc_age >= ODRIVE_ENC_STALE_TICKS or ax.hb_age >= ODRIVE_HEARTBEAT_STALE_TICKS
+                # stale after that many whole periods without one (fw_odrive_tick: ages saturate one past it)
+                ax.enc_age = min(ax.enc_age + 1, ODRIVE_ENC_STALE_TICKS + 1)
+                ax.hb_age = min(ax.hb_age + 1, ODRIVE_HEARTBEAT_STALE_TICKS + 1)
+                stale = stale or ax.enc_age > ODRIVE_ENC_STALE_TICKS or ax.hb_age > ODRIVE_HEARTBEAT_STALE_TICKS
             if stale and self.mode == proto_mod.Mode.RUN:
                 self._latch(proto_mod.Fault.NODE_STALE, tx)
         self.ticks_since_heartbeat += 1
