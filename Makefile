@@ -77,8 +77,10 @@ fuzz:
 	bash hil/fuzz.sh --seconds 60
 
 # The reduced fault campaign over vcan (inside the guest kernel): 0 false accepts, 0 crashes, 0 torque excursions.
+# The quick matrix (in the vcan guest), then the odrive bus profile's, in-process (~10 s; docs/faults.md).
 faults:
 	mkdir -p artifacts && $(TWMR) faults --quick --markdown artifacts/faults.md
+	$(TWMR) faults --quick --design design/odrive.toml --target inproc --markdown artifacts/faults-odrive.md
 
 # The high-volume fault campaign on the firmware core in-process (a shared library, the same injector and
 # model as `faults`, plus a UBSan + ASan replay of every wire stream): >= 10^5 faults, 0 false accepts.
