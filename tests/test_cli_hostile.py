@@ -183,6 +183,7 @@ CASES: list[Case] = [
     _c("faults", "--design", "missing/nope.toml", "--target", "inproc"),
     _c("faults", "--specs", "drop[encoder]=0.1"),
     _c("hil", "case3-matched", "--faults", "drop[heartbeat]=0.1"),
+    _c("hil", "case3-matched", "--design", "design/odrive.toml", "--faults", "drop[wheel_right]=0.1"),
     _c("faults", "--limits", "--no-matrix", "--seeds", "9"),
     _c("faults", "--limits", "--no-matrix", "--jobs", "0"),
     _c("faults", "--limits", "--no-matrix", "--jobs", "x"),

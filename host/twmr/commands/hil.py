@@ -30,7 +30,7 @@ from twmr.sim.mcsample import load_sample
 from twmr.sim.metrics import evaluate
 from twmr.sim.plant import PRESETS, plant
 from twmr.sim.scenarios import SCENARIOS, scenario
-from twmr.wire.faults import FaultSpec
+from twmr.wire.faults import FaultSpec, targets_for
 from twmr.wire.protocol import Fault, Mode
 
 
@@ -263,7 +263,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--firmware {str(args.firmware)!r}: not executable")
     df = load_design(args.design)  # a bad design fails here, in one line, before any build or boot
     if args.faults is not None:
-        FaultSpec.parse(args.faults)  # a malformed spec fails here, in one line, before any guest boots
+        # a malformed spec, or a target the design's bus profile lacks, fails here in one line before any guest boots
+        FaultSpec.parse(args.faults, targets_for(df.bus))
         if args.mode != "lockstep":
             raise UsageError("--faults needs --mode lockstep (in real time the firmware's own clock decides)")
         if args.no_firmware:
