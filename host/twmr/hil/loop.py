@@ -80,6 +80,7 @@ from twmr.sim.scenarios import Scenario, scenario
 from twmr.sim.sensors import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, TORQUE_LSB_NM, RawInput
 from twmr.wire import e2e as e2e
 from twmr.wire import identity as identity
+from twmr.wire import odrive as odrive
 from twmr.wire import protocol as proto_mod
 from twmr.wire.faults import FaultLayer, FaultSpec, targets_for
 from twmr.wire.transport import Frame, FrameLog, Transport, open_transport
@@ -225,9 +226,8 @@ def refs_raw(scen: Scenario, t: float) -> tuple[int, int]:
 
 
 def _reaches_core(f: Frame) -> bool:
-    """Whether the firmware port's receive filter passes ``f`` to the core (docs/protocol.md, "Bus")."""
-    return (not f.extended and not f.remote and f.arbitration_id >= 0
-            and f.arbitration_id & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE)  # fmt: skip
+    """Whether the firmware port's receive filter passes ``f`` to the core (twmr profile)."""
+    return odrive.port_receives(f.arbitration_id, extended=f.extended, remote=f.remote)
 
 
 @dataclass

@@ -46,7 +46,6 @@ from twmr.sim.sensors import ENC_LSB_RAD, SPEED_LSB_RADPS, RawInput
 from twmr.wire import e2e as e2e
 from twmr.wire import imuframe as imuframe
 from twmr.wire import odrive as odrive
-from twmr.wire import protocol as proto_mod
 from twmr.wire.odrive import AxisError, AxisState, ControlMode, InputMode
 from twmr.wire.transport import Frame
 
@@ -207,10 +206,7 @@ class OdriveRig:
 
     def reaches_core(self, f: Frame) -> bool:
         """The firmware port's receive filter on this profile: the robot's ID block and both nodes' IDs."""
-        fid = f.arbitration_id
-        if f.extended or f.remote or fid < 0:
-            return False
-        return fid & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE or fid >> odrive.CMD_ID_BITS in self.nodes
+        return odrive.port_receives(f.arbitration_id, extended=f.extended, remote=f.remote, nodes=self.nodes)
 
     def on_command(self, fid: int, data: bytes, t_s: float) -> bool:
         """A firmware frame to an axis; False when ``fid`` is none of the axes' commands."""

@@ -266,12 +266,9 @@ def trajectory(steps: int, *, scenario_name: str = "case3-matched") -> list[Any]
 
 
 def reaches_core(msg: Any, nodes: tuple[int, ...] = ()) -> bool:
-    """The port's receive filter: standard data frames of the robot's ID block (docs/protocol.md, "Bus"), and on
-    the odrive profile those of the ODrive ``nodes`` (CANSimple: ``node_id << 5 | cmd_id``)."""
-    if msg.is_extended_id or msg.is_remote_frame:
-        return False
-    fid = msg.arbitration_id
-    return fid & proto_mod.ID_BLOCK_MASK == proto_mod.ID_BLOCK_BASE or (fid >> odrive.CMD_ID_BITS) in nodes
+    """The port's receive filter (``twmr.wire.odrive.port_receives``) on a python-can message."""
+    return odrive.port_receives(msg.arbitration_id, extended=msg.is_extended_id, remote=msg.is_remote_frame,
+                                nodes=nodes)  # fmt: skip
 
 
 class _Program:

@@ -31,6 +31,7 @@ from cantools.database.can import Database
 from twmr.control.designfile import BusConfig, DesignFile
 from twmr.errors import ProtocolError
 from twmr.fixedpoint import f32q as f32q
+from twmr.wire import protocol as protocol
 
 #: The contract: firmware/can/odrive.dbc in the repository.
 DBC_PATH = Path(__file__).resolve().parents[3] / "firmware" / "can" / "odrive.dbc"
@@ -123,6 +124,15 @@ def frame_id(node_id: int, cmd_id: int) -> int:
     if not 0 <= cmd_id <= CMD_ID_MASK:
         raise ProtocolError(f"CANSimple cmd ID must be 0..{CMD_ID_MASK}, got {cmd_id!r}")
     return node_id << CMD_ID_BITS | cmd_id
+
+
+def port_receives(arbitration_id: int, *, extended: bool, remote: bool, nodes: tuple[int, ...] = ()) -> bool:
+    """The firmware port's receive filter (docs/protocol.md, "Bus"): standard data frames of the robot's ID
+    block and, on the odrive profile, those of the ODrive ``nodes`` (CANSimple ``node_id << 5 | cmd_id``)."""
+    if extended or remote or arbitration_id < 0:
+        return False
+    return (arbitration_id & protocol.ID_BLOCK_MASK == protocol.ID_BLOCK_BASE
+            or arbitration_id >> CMD_ID_BITS in nodes)  # fmt: skip
 
 
 def split_id(arbitration_id: int) -> tuple[int, int]:
