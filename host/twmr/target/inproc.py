@@ -59,45 +59,45 @@ FUZZ_IDS = (0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106, 0x107, 0x108, 0x109
 FUZZ_PROGRAM_MAX = 1 << 20
 
 
-def build(*, quiet: bool = True, cfg_dir: Path | None = None, build_dir: Path | None = None) -> Path:
+def build(
+    *, quiet: bool = True, cfg_dir: Path | None = None, build_dir: Path | None = None, library_only: bool = False,
+    what: str = "",
+) -> Path:
     """Build the shared library and the sanitizer replay executable (``make -C firmware/inproc``).
 
     ``cfg_dir``: a design's generated constants (``twmr.target.build.config_dir``; its ``bus_config.h``
-    picks the profile), built under ``build_dir`` (default ``build/``); returns the library's path.
+    picks the profile), built under ``build_dir`` (default ``build/``); ``library_only`` skips the replay
+    executable; returns the library's path. ``what`` names the build in the error.
     """
+    lib = LIBRARY if build_dir is None else build_dir.resolve() / "inproc" / LIBRARY.name
     args = ["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc")]
     if cfg_dir is not None:
         args.append(f"CFG={cfg_dir.resolve()}")
     if build_dir is not None:
         args.append(f"BUILD={build_dir.resolve()}")
+    if library_only:
+        args.append(str(lib))
     r = subprocess.run(args, capture_output=quiet, text=True)
     if r.returncode != 0:
-        raise HilError(f"building the in-process firmware failed: {(r.stderr or '').strip()[-400:]}")
-    return LIBRARY if build_dir is None else build_dir.resolve() / "inproc" / LIBRARY.name
+        raise HilError(f"building the in-process firmware{what} failed: {(r.stderr or '').strip()[-400:]}")
+    return lib
 
 
 def library_for(df: Any) -> Path:
     """The shared library of the core built with the constants of design ``df`` (built or brought up to date).
 
-    The committed design is ``build/inproc/libtwmr-fw.so``; any other (another Ts, a scenario variant) gets
-    its constants generated into ``build/config-<hash>/`` (``twmr.target.build.config_dir``) and its own
-    library in ``build/fw-<hash>/inproc/``, as the Linux firmware does (``twmr.hil.loop.firmware_for``).
+    The committed design is ``build/inproc/libtwmr-fw.so``; any other (another Ts, a scenario variant, the
+    ODrive profile) gets its constants generated into ``build/verify/config-<hash>/``
+    (``twmr.target.build.config_dir``) and its own library in ``build/fw-<hash>/inproc/``, as the Linux
+    firmware does (``twmr.hil.loop.firmware_for``).
     """
     from twmr.target.build import config_dir
 
     cfg = config_dir(df)
+    what = f" for design {df.sha256()[:12]}"
     if cfg.resolve() == (REPO_ROOT / "firmware" / "generated").resolve():
-        lib, args = LIBRARY, [str(LIBRARY)]
-    else:
-        out = REPO_ROOT / "build" / f"fw-{df.sha256()[:16]}"
-        lib = out / "inproc" / LIBRARY.name
-        args = [f"BUILD={out}", f"CFG={cfg}", str(lib)]
-    r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT / "firmware" / "inproc"), *args], capture_output=True,
-                       text=True, check=False)  # fmt: skip
-    if r.returncode != 0:
-        raise HilError(f"building the in-process firmware for design {df.sha256()[:12]} failed: "
-                       f"{r.stderr.strip()[-400:]}")  # fmt: skip
-    return lib
+        return build(library_only=True, what=what)
+    return build(cfg_dir=cfg, build_dir=REPO_ROOT / "build" / f"fw-{df.sha256()[:16]}", library_only=True, what=what)
 
 
 class InProcessFirmware:

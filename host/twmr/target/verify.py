@@ -283,7 +283,7 @@ def odrive_core_check(df: DesignFile, *, steps: int, seed: int) -> dict[str, obj
     from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
     from twmr.target import inproc as inproc
 
-    lib = inproc.build(cfg_dir=config_dir(df), build_dir=BUILD_DIR / f"inproc-{df.sha256()[:16]}")
+    lib = inproc.library_for(df)
     fw = inproc.InProcessFirmware(lib)
     model = FirmwareModel(fixed_point_design(df))
     frames = bad = 0
