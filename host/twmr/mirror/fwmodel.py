@@ -160,6 +160,7 @@ class Verdict:
 # One verdict per outcome, shared and never mutated: ``check`` runs for every frame on the wire and hands
 # these out instead of building a new object each time (the oracle's per-frame cost in the emulated guest).
 _COMMAND, _CLOCK = Verdict("command"), Verdict("clock")
+_SENSOR, _STEP = Verdict("sensor"), Verdict("step")
 _REJECTED = tuple(Verdict("rejected", why) for why in range(len(REJECT_CLASSES)))
 #: ``e2e.check_counter(last, received)`` for every pair of valid counters, looked up instead of called.
 _COUNTER_STATUS = tuple(
@@ -333,10 +334,10 @@ class FirmwareModel:
         self.fresh_counter[i], self.fresh_age[i] = counter, 0
         if self.pending_mask != SET_COMPLETE_MASK:
             if rx != 3 or not self._complete_with_fresh(counter):
-                return Verdict("sensor")
+                return _SENSOR
             self.stale_sets += 1
         self.pending_mask = 0
-        return Verdict("step")
+        return _STEP
 
     def _complete_with_fresh(self, counter: int) -> bool:
         """``proto_complete_with_fresh``: the missing messages of the set closed by WheelRight, fresh enough."""
@@ -505,7 +506,7 @@ class FirmwareModel:
             nodes.imu_counter = data[1] & 0xF
             self._control_step(nodes.imu_counter, tx)
             tx.rejects = sum(self.rejects) != self.rejects_reported
-            return Verdict("step")
+            return _STEP
         node, cmd = frame_id >> odrive.CMD_ID_BITS, frame_id & odrive.CMD_ID_MASK
         if node not in nodes.nodes:
             return None
@@ -523,12 +524,12 @@ class FirmwareModel:
                         nodes.f32_rejects[status.name.lower()] += 1
                 return self._reject(OUT_OF_RANGE)
             axis.enc_raw, axis.speed_raw, axis.enc_age = ws.enc_raw, ws.speed_raw, 0
-            return Verdict("sensor")
+            return _SENSOR
         hb = odrive.decode_heartbeat(data)
         axis.axis_error, axis.axis_state, axis.hb_age = hb.axis_error, hb.axis_state, 0
         if hb.axis_error != 0 and self.mode == proto_mod.Mode.RUN:
             self._latch(proto_mod.Fault.AXIS_ERROR, tx)
-        return Verdict("sensor")
+        return _SENSOR
 
     def on_frame(self, frame_id: int, data: bytes, *, extended: bool = False, remote: bool = False) -> list[Sent]:
         """``fw_on_frame``: the frames the firmware sends in answer to this one (often none)."""
