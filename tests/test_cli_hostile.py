@@ -73,6 +73,15 @@ BAD_DESIGNS: dict[str, str] = {
     "format-float": "[formats]\ns = 1.5\n",
     "format-huge": "[formats]\ns = 90\n",
     "format-unknown": "[formats]\nspeed = 20\n",
+    "bus-profile-unknown": '[bus]\nprofile = "canopen"\n',
+    "bus-node-id-64": '[bus]\nprofile = "odrive"\nleft_node_id = 64\n',
+    "bus-node-id-8": '[bus]\nprofile = "odrive"\nright_node_id = 8\n',  # its ID block holds our own frames
+    "bus-node-ids-equal": '[bus]\nprofile = "odrive"\nleft_node_id = 1\nright_node_id = 1\n',
+    "bus-bitrate-odd": "[bus]\nbitrate_bps = 123456\n",
+    "bus-encoder-slow": '[bus]\nprofile = "odrive"\nencoder_rate_hz = 50.0\n',
+    "odrive-direction-0": '[bus]\nprofile = "odrive"\n[odrive]\ndirection_left = 0\n',
+    "odrive-gear-negative": '[bus]\nprofile = "odrive"\n[odrive]\ngear_ratio = -5.0\n',
+    "odrive-motor-limit-low": '[bus]\nprofile = "odrive"\n[odrive]\nmotor_torque_limit_nm = 1.0\n',
     "torque-limit-zero": "[actuator]\ntorque_limit_nm = 0.0\n",
     "binary": "\x00\x01\x02\xff",
 }
