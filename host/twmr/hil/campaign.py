@@ -30,7 +30,7 @@ import functools
 import math
 import subprocess
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -451,7 +451,7 @@ def search_limits(ts_list: Sequence[float], scen_name: str, *, seeds: Sequence[i
     try:
         for ts_ms in ts_list:
             searches: list[tuple[str, Sequence[float], Callable[[float], str], Sequence[int]]] = [
-                (what, DROP_GRID, functools.partial(_group_spec, targets=tuple(targets)), seeds)
+                (what, DROP_GRID, functools.partial(drop_limit_spec, targets=tuple(targets)), seeds)
                 for what, targets in groups
             ]
             if delay:
@@ -476,10 +476,6 @@ def search_limits(ts_list: Sequence[float], scen_name: str, *, seeds: Sequence[i
         if pool is not None:
             pool.shutdown()
     return limits
-
-
-def _group_spec(rate: float, targets: tuple[str, ...]) -> str:
-    return drop_limit_spec(rate, targets)
 
 
 def _delay_spec(ms: float) -> str:
@@ -545,6 +541,20 @@ def verdict(cells: Sequence[Cell]) -> list[str]:
     return bad
 
 
+def _table(head: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(str(v) for v in vals) + " |" for vals in rows]
+    return "\n".join(lines)
+
+
+def _ttf(r: dict[str, Any]) -> str:
+    return "-" if r["time_to_fault_ms"] is None else f"{r['time_to_fault_ms']:g}"
+
+
+def _mismatches(c: Cell, r: dict[str, Any]) -> object:
+    return r["mismatches"] if not c.error else f"error: {c.error}"
+
+
 def markdown_table(cells: Sequence[Cell]) -> str:
     """The campaign as a Markdown table (docs/faults.md); the actuator-side columns are the last three."""
     head = (
@@ -552,21 +562,20 @@ def markdown_table(cells: Sequence[Cell]) -> str:
         "false accepts", "FAULT", "time to FAULT ms", "balance held", "max tilt after t0 rad", "frame mismatches",
         "host rejects", "torque frames lost", "actuator timeouts",
     )  # fmt: skip
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for c in cells:
+
+    def row(c: Cell) -> tuple[object, ...]:
         r = c.row()
-        ttf = r["time_to_fault_ms"]
         tilt = r["max_tilt_after_fault_rad"]
-        vals = (
+        return (
             c.scenario, f"{c.ts_ms:g}", f"`{c.spec}`" if c.kind != "none" else "none", c.rate, r["injected"],
             r["must_reject"], r["detected"], r["fw_rejected"], r["false_accepts"],
             r["fault"] or ("restart seen" if r["restart_detected"] else "-"),
-            "-" if ttf is None else f"{ttf:g}", "yes" if r["balance_held"] else "no",
-            "-" if tilt is None else f"{tilt:.3f}", r["mismatches"] if not c.error else f"error: {c.error}",
+            _ttf(r), "yes" if r["balance_held"] else "no",
+            "-" if tilt is None else f"{tilt:.3f}", _mismatches(c, r),
             r["torque_rejected_by_host"], r["torque_lost"], r["actuator_timeouts"],
         )  # fmt: skip
-        lines.append("| " + " | ".join(str(v) for v in vals) + " |")
-    return "\n".join(lines)
+
+    return _table(head, map(row, cells))
 
 
 def odrive_markdown_table(cells: Sequence[Cell]) -> str:
@@ -574,16 +583,14 @@ def odrive_markdown_table(cells: Sequence[Cell]) -> str:
     head = ("scenario", "fault", "rate", "injected", "built invalid (E2E)", "detected of those",
             "CANSimple corrupted: float refused", "undetectable by design", "false accepts", "FAULT",
             "time to FAULT ms", "balance held", "frame mismatches")  # fmt: skip
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for c in cells:
+
+    def row(c: Cell) -> tuple[object, ...]:
         r = c.row()
-        ttf = r["time_to_fault_ms"]
-        vals = (c.scenario, f"`{c.spec}`" if c.kind != "none" else "none", c.rate, r["injected"], r["must_reject"],
+        return (c.scenario, f"`{c.spec}`" if c.kind != "none" else "none", c.rate, r["injected"], r["must_reject"],
                 r["detected"], r["detected_plausibility"], r["undetectable"], r["false_accepts"], r["fault"] or "-",
-                "-" if ttf is None else f"{ttf:g}", "yes" if r["balance_held"] else "no",
-                r["mismatches"] if not c.error else f"error: {c.error}")  # fmt: skip
-        lines.append("| " + " | ".join(str(v) for v in vals) + " |")
-    return "\n".join(lines)
+                _ttf(r), "yes" if r["balance_held"] else "no", _mismatches(c, r))  # fmt: skip
+
+    return _table(head, map(row, cells))
 
 
 #: ``controller_delay_limit`` per Ts: (largest delay that balances, first that does not), ms.
@@ -594,22 +601,22 @@ def limits_table(limits: Sequence[Limit], controller: DelayLimits | None = None)
     """The limit search as a Markdown table, one row per (Ts, search); ``controller``: ``controller_delay_limit``."""
     head = ("Ts ms", "scenario", "search", "largest that balances", "first failing", "first failure",
             "runs")  # fmt: skip
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
     def fmt(v: float | None, what: str) -> str:
         if v is None:
             return "-"
         return f"{v:g} ms" if what.startswith("delay") else f"{v * 100:g} %"
 
-    for lim in limits:
-        vals = (f"{lim.ts_ms:g}", lim.scenario, lim.what, fmt(lim.largest_ok, lim.what),
-                fmt(lim.first_failing, lim.what), lim.first_failure or "-", len(lim.runs))  # fmt: skip
-        lines.append("| " + " | ".join(str(v) for v in vals) + " |")
+    rows: list[tuple[object, ...]] = [
+        (f"{lim.ts_ms:g}", lim.scenario, lim.what, fmt(lim.largest_ok, lim.what), fmt(lim.first_failing, lim.what),
+         lim.first_failure or "-", len(lim.runs))
+        for lim in limits
+    ]  # fmt: skip
     for ts_ms, (ok, bad) in (controller or {}).items():
         scen = next((lim.scenario for lim in limits if lim.ts_ms == ts_ms), "-")
-        lines.append(f"| {ts_ms:g} | {scen} | delay, the controller alone (no CAN, no watchdog) | "
-                     f"{fmt(ok, 'delay')} | {fmt(bad, 'delay')} | - | - |")  # fmt: skip
-    return "\n".join(lines)
+        rows.append((f"{ts_ms:g}", scen, "delay, the controller alone (no CAN, no watchdog)", fmt(ok, "delay"),
+                     fmt(bad, "delay"), "-", "-"))  # fmt: skip
+    return _table(head, rows)
 
 
 def parse_ts_list(text: str) -> list[float]:
