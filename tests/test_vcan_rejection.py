@@ -73,14 +73,23 @@ def bus() -> Iterator[Any]:
         b.shutdown()
 
 
+#: A test that needs the host to keep pace with the firmware's watchdog runs the
+#: firmware at this tick: 4 periods of silence are then 200 ms, not 20 ms. At the
+#: design's 5 ms, Python in the one-vCPU TCG guest sometimes took longer than
+#: 20 ms between FwStatus RUN and the first set, so the watchdog fired first
+#: (CI stop 19: an UNSOLICITED torque frame where the first reply was expected).
+SLOW_TICK_US = 50_000
+
+
 @pytest.fixture
-def firmware(bus: Any) -> Iterator[subprocess.Popen[str]]:
+def firmware(bus: Any, request: pytest.FixtureRequest) -> Iterator[subprocess.Popen[str]]:
     exe = FIRMWARE if FIRMWARE.exists() else FIRMWARE_PLAIN
     if not exe.exists():
         pytest.fail(f"{FIRMWARE} is not built: run make -C firmware")
     env = dict(os.environ, ASAN_OPTIONS="detect_leaks=0:abort_on_error=0", UBSAN_OPTIONS="print_stacktrace=1")
+    tick = ["--tick-us", str(SLOW_TICK_US)] if request.node.get_closest_marker("slow_tick") else []
     proc = subprocess.Popen(
-        [str(exe), "--channel", CHANNEL, "--exit-after-idle-s", "60"],
+        [str(exe), "--channel", CHANNEL, "--exit-after-idle-s", "60", *tick],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -261,13 +270,14 @@ def test_out_of_range_values_are_counted(host: Host):
     assert status.mode == protocol.Mode.IDLE
 
 
+@pytest.mark.slow_tick
 def test_watchdog_latches_fault_and_only_clear_leaves_it(host: Host):
     host.send_command(ModeRequest.ENABLE)
     assert host.wait_for(FW_STATUS_ID, lambda s: s.mode == protocol.Mode.RUN)
     for _ in range(10):
         c = host.send_set()
         assert host.wait_for(TORQUE_COMMAND_ID).sensor_counter == c
-    # Silence: after 4 periods without a set (20 ms at the default tick) the firmware latches FAULT.
+    # Silence: after 4 periods without a set (200 ms at SLOW_TICK_US) the firmware latches FAULT.
     zero = host.wait_for(TORQUE_COMMAND_ID, lambda t: t.sensor_counter == protocol.UNSOLICITED)
     assert (zero.torque_left_raw, zero.torque_right_raw) == (0, 0)
     status = host.wait_for(FW_STATUS_ID)
