@@ -19,6 +19,7 @@ import io
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -90,7 +91,8 @@ BAD_DESIGNS: dict[str, str] = {
 @dataclass(frozen=True)
 class Case:
     """One hostile command line: argv (``{design}`` = a bad design file, ``{file}`` = a junk file,
-    ``{mcap}`` = junk named .mcap, ``{toml}`` = a TOML file that is no Monte Carlo sample or uncertainty)."""
+    ``{mcap}`` = junk named .mcap, ``{toml}`` = a TOML file that is no Monte Carlo sample or uncertainty,
+    ``{busy_port}`` = a TCP port in use on 127.0.0.1)."""
 
     argv: tuple[str, ...]
     design: str | None = None
@@ -243,6 +245,17 @@ CASES: list[Case] = [
     _c("hil", "case3-matched", "--record", "missing/x.mcap"),
     _c("hil", "case3-matched", "--live", "abc"),
     _c("hil", "case3-matched", "--live", "70000"),
+    _c("hil", "case3-matched", "--live", "-1"),
+    # the live port is checked here before a guest boots or a firmware builds: free, local, IPv4 for the guest
+    _c("hil", "case3-matched", "--live", "{busy_port}"),
+    _c("hil", "case3-matched", "--vm", "always", "--live", "{busy_port}"),
+    _c("hil", "case3-matched", "--vm", "never", "--live", "{busy_port}"),
+    _c("hil", "case3-matched", "--vm", "always", "--live", "--live-host", "::1"),
+    _c("hil", "case3-matched", "--vm", "always", "--live", "--live-host", "203.0.113.9"),
+    _c("hil", "case3-matched", "--vm", "never", "--live", "--live-host", "203.0.113.9"),
+    _c("hil", "case3-matched", "--live", "--live-host", "example.org"),
+    _c("hil", "case3-matched", "--live", "--live-host", ""),
+    _c("hil", "case3-matched", "--live-host", "0.0.0.0"),
     _c("hil", "case3-matched", "--sample", "missing.toml"),
     _c("hil", "case3-matched", "--sample", "{toml}"),  # found while reviewing: it booted the guest first
     _c("hil", "case3-matched", "--sample", "{file}"),
@@ -390,8 +403,22 @@ def _materialise(case: Case, cwd: Path, scratch: Path) -> list[str]:
     mcap.write_bytes(b"not an MCAP file\n" * 4)
     toml = scratch / "other.toml"
     toml.write_text("[x]\ny = 1\n")
-    subst = {"{design}": design, "{file}": junk, "{mcap}": mcap, "{toml}": toml}
+    subst = {"{design}": design, "{file}": junk, "{mcap}": mcap, "{toml}": toml, "{busy_port}": BUSY_PORT}
     return [str(subst[a]) if a in subst else a for a in case.argv]
+
+
+#: A TCP port on 127.0.0.1 that this module keeps listening on (``{busy_port}`` in a case).
+BUSY_PORT = 0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _busy_port() -> Iterator[None]:
+    global BUSY_PORT
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        BUSY_PORT = s.getsockname()[1]
+        yield
 
 
 def _tree(path: Path) -> list[str]:

@@ -253,6 +253,19 @@ async def _watch(port: int, topics: set[str], want: int) -> tuple[dict[str, dict
         return channels, got
 
 
+
+async def _watch_when_up(port: int, topics: set[str], want: int, tries: int = 300) -> tuple[dict, dict]:
+    """``_watch``, retried until the server answers: it starts with the run (and through a port forwarded into
+    the guest, QEMU accepts the connection here and closes it while nothing listens there yet)."""
+    import websockets
+
+    for _ in range(tries):
+        try:
+            return await _watch(port, topics, want)
+        except (OSError, EOFError, websockets.exceptions.InvalidHandshake, websockets.exceptions.ConnectionClosed):
+            await asyncio.sleep(0.1)
+    raise AssertionError(f"no live view on port {port}")
+
 def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> None:
     lv = LiveView(0, announce=False)
     rec = Recorder(None, META, sinks=[lv])

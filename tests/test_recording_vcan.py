@@ -2,7 +2,8 @@
 
 Runs inside the guest kernel (``make test-guest``); the live view is served
 inside the guest too, and the WebSocket client of these tests connects to it
-there (the guest's ports are not forwarded to the host).
+there. tests/test_recording_guest.py watches a guest run from the host,
+through the forwarded port.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import can
 import pytest
 
 from conftest import VCAN_CHANNEL
-from test_recording import _watch
+from test_recording import _watch_when_up
 from twmr.errors import SimulationDiverged
 from twmr.hil.loop import HilResult, run_hil
 from twmr.hil.recording import TOPIC_FRAMES, TOPIC_STATE, TOPIC_TORQUE, info, iter_json, read_sim
@@ -62,15 +63,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-async def _watch_when_up(port: int, topics: set[str], want: int) -> tuple[dict, dict]:
-    for _ in range(300):  # the server starts with the run: retry until it listens
-        try:
-            return await _watch(port, topics, want)
-        except OSError:
-            await asyncio.sleep(0.1)
-    raise AssertionError(f"no live view on port {port}")
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])

@@ -203,6 +203,127 @@ def test_run_in_guest_sh_usage_errors_exit_125() -> None:
         assert "twmr-vm" in r.stderr or "Usage" in r.stderr or "run-in-guest.sh" in r.stderr
 
 
+# ------------------------------------------------------- forwarded ports --
+
+
+def test_run_in_guest_passes_each_forward_as_hostfwd(monkeypatch: pytest.MonkeyPatch) -> None:
+    rec = _Recorder()
+    monkeypatch.setattr(vm.subprocess, "run", rec)
+    fwd = vm.PortForward("127.0.0.1", 8765, 9000)
+    vm.run_in_guest(["true"], [], 5, forwards=[fwd])
+    cmd = rec.calls[0][0]
+    i = cmd.index("--hostfwd")
+    assert cmd[i + 1] == f"127.0.0.1:8765-{vm.GUEST_NET_ADDR}:9000" == fwd.spec
+    assert cmd.index("--") > i + 1  # a launcher option, before the command
+
+
+def test_check_listen_refuses_a_busy_port_and_picks_a_free_one() -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(ValueError, match="in use"):
+            vm.check_listen("127.0.0.1", port)
+        with pytest.raises(ValueError, match="in use"):
+            vm.forward_port("localhost", port)
+    assert vm.check_listen("127.0.0.1", port) == port  # free again once closed
+    free = vm.check_listen("127.0.0.1", 0)
+    assert 0 < free <= 65535
+    fwd = vm.forward_port("127.0.0.1", 0)
+    assert fwd.host_port == fwd.guest_port and fwd.host_port > 0 and fwd.host_addr == "127.0.0.1"
+
+
+@pytest.mark.parametrize(
+    ("addr", "port", "why"),
+    [
+        ("127.0.0.1", 70000, "0-65535"),
+        ("127.0.0.1", -1, "0-65535"),
+        ("example.org", 8765, "not an IP address"),  # no lookups
+        ("", 8765, "not an IP address"),
+        ("203.0.113.9", 8765, "not an address of this machine"),  # TEST-NET-3: never local
+    ],
+)
+def test_check_listen_says_why_not(addr: str, port: int, why: str) -> None:
+    with pytest.raises(ValueError, match=why):
+        vm.check_listen(addr, port)
+
+
+def test_forward_port_wants_ipv4_as_qemu_does() -> None:
+    with pytest.raises(ValueError, match="IPv4"):
+        vm.forward_port("::1", 8765)
+    assert vm.forward_port("localhost", 0).host_addr == "127.0.0.1"
+
+
+_FAKE_VNG = """#!/usr/bin/env bash
+printf '%s\n' "$@" >"$TWMR_TEST_VNG_ARGS"
+exit 1
+"""
+
+
+def _launch_with_fake_vng(tmp_path: Path, *opts: str) -> tuple[subprocess.CompletedProcess[str], list[str], Path]:
+    """run-in-guest.sh with a vng that records its arguments and boots nothing: (result, vng argv, results dir)."""
+    vng = tmp_path / "vng"
+    vng.write_text(_FAKE_VNG)
+    vng.chmod(0o755)
+    kernel = tmp_path / "vmlinuz"
+    kernel.write_text("")
+    results = tmp_path / "results"
+    args_file = tmp_path / "vng-args"
+    env = {**os.environ, "TWMR_VNG": str(vng), "TWMR_VM_KERNEL": str(kernel), "TWMR_TEST_VNG_ARGS": str(args_file)}
+    r = subprocess.run(["bash", str(VM_DIR / "run-in-guest.sh"), "--results", str(results), *opts, "--", "true"],
+                       capture_output=True, text=True, env=env, check=False, timeout=60)  # fmt: skip
+    return r, args_file.read_text().splitlines() if args_file.exists() else [], results
+
+
+def test_hostfwd_gives_the_guest_a_restricted_nic_with_the_forwards(tmp_path: Path) -> None:
+    r, argv, results = _launch_with_fake_vng(
+        tmp_path, "--hostfwd", "127.0.0.1:8765-10.0.2.15:8765", "--hostfwd=0.0.0.0:9000-10.0.2.15:9001"
+    )
+    assert r.returncode == 125  # the fake vng booted nothing
+    qemu = next(a for a in argv if a.startswith("--qemu-opts="))
+    assert (
+        " -netdev user,id=twmrnet,restrict=on,hostfwd=tcp:127.0.0.1:8765-10.0.2.15:8765,"
+        "hostfwd=tcp:0.0.0.0:9000-10.0.2.15:9001 -device virtio-net-pci,netdev=twmrnet,mac=52:54:00:74:77:01"
+    ) in qemu
+    mac, addr = (results / "net").read_text().split()
+    assert mac in qemu and addr == "10.0.2.15"  # what the guest stage gives the NIC it finds by that MAC
+
+
+def test_without_hostfwd_the_guest_has_no_network(tmp_path: Path) -> None:
+    r, argv, results = _launch_with_fake_vng(tmp_path)
+    assert r.returncode == 125 and argv, r.stderr
+    assert not any("-netdev" in a or "--net" in a for a in argv), argv
+    assert not (results / "net").exists()
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "8765",
+        "127.0.0.1:8765",
+        "localhost:8765-10.0.2.15:8765",  # QEMU takes no names
+        "127.0.0.1:0-10.0.2.15:8765",
+        "127.0.0.1:65536-10.0.2.15:8765",
+        "127.0.0.1:8765-10.0.2.15:99999",
+        "256.0.0.1:8765-10.0.2.15:8765",
+        "127.0.0.1:8765-192.168.1.5:8765",  # outside QEMU's user network
+        "127.0.0.1:8765-10.0.2.2:8765",  # QEMU's own gateway
+        "127.0.0.1:8765-10.0.2.15:8765;reboot",
+    ],
+)
+def test_a_bad_hostfwd_is_a_usage_error_before_any_boot(tmp_path: Path, spec: str) -> None:
+    r, argv, _ = _launch_with_fake_vng(tmp_path, "--hostfwd", spec)
+    assert r.returncode == 125 and "--hostfwd" in r.stderr, r.stderr
+    assert argv == []  # vng never ran
+
+
+def test_forwards_to_two_guest_addresses_are_refused(tmp_path: Path) -> None:
+    r, argv, _ = _launch_with_fake_vng(
+        tmp_path, "--hostfwd", "127.0.0.1:1-10.0.2.15:1", "--hostfwd", "127.0.0.1:2-10.0.2.16:2"
+    )
+    assert r.returncode == 125 and "one guest address" in r.stderr and argv == []
+
+
 # ------------------------------------------------------------ a real guest --
 
 _GUEST_PROBE = textwrap.dedent(

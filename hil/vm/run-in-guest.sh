@@ -4,6 +4,7 @@
 #
 #   run-in-guest.sh [--rwdir DIR]... [--overlay DIR]... [--memory 1G]
 #                   [--cpus 1] [--timeout 600] [--results DIR] [--keep]
+#                   [--hostfwd HOSTADDR:HOSTPORT-GUESTADDR:GUESTPORT]...
 #                   [--show-console] [--verbose] -- CMD...
 #
 # One vCPU by default: under TCG a second one mostly competes with QEMU's
@@ -21,6 +22,14 @@
 # With "fastfs" (default; TWMR_VM_FASTFS=0 turns it off) the guest sees the
 # host tree through a cached 9p mount under a throw-away overlay: everything
 # is writable, and everything outside the --rwdir folders is discarded.
+#
+# --hostfwd forwards a TCP port of the host to the guest (QEMU's user-mode
+# networking, hostfwd): QEMU listens on HOSTADDR:HOSTPORT here and connects
+# to GUESTADDR:GUESTPORT in the guest. The guest then has one NIC, up, with
+# GUESTADDR/24 (which must be in QEMU's user network 10.0.2.0/24; 10.0.2.15
+# is its usual guest address), and no route out: the network is restricted
+# (restrict=on), so the guest reaches nothing and only the forwarded ports
+# reach it. Without --hostfwd the guest has no network at all.
 #
 # Exit status: CMD's exit status, or 125 when the guest did not report one
 # (boot failure, timeout, vcan setup failure, bad usage); 128+N on signal N.
@@ -56,6 +65,24 @@ if [[ "${1:-}" == "--in-guest" ]]; then
         fi
         ip link set up "$ch" >&3 2>&1 || fail_setup "ip link set up $ch failed"
     done
+    # The forwarded ports' NIC (--hostfwd): found by the MAC the host stage gave it.
+    if [[ -s "$res/net" ]]; then
+        read -r mac addr <"$res/net"
+        modprobe virtio_net >&3 2>&1 || fail_setup "modprobe virtio_net failed (kernel $(uname -r))"
+        nic=""
+        for _ in $(seq 50); do
+            for d in /sys/class/net/*; do
+                if [[ "$(cat "$d/address" 2>/dev/null)" == "$mac" ]]; then nic="$(basename -- "$d")"; fi
+            done
+            [[ -n "$nic" ]] && break
+            sleep 0.1
+        done
+        [[ -n "$nic" ]] || fail_setup "no network interface with MAC $mac (virtio-net) in the guest"
+        ip link set up lo >&3 2>&1 || fail_setup "ip link set up lo failed"
+        ip addr add "$addr/24" dev "$nic" >&3 2>&1 || fail_setup "ip addr add $addr/24 dev $nic failed"
+        ip link set up "$nic" >&3 2>&1 || fail_setup "ip link set up $nic failed"
+        printf 'network: %s %s/24 (forwarded ports only)\n' "$nic" "$addr" >&3
+    fi
     # Fast file system: vng's root is 9p without caching, so every stat/open/
     # read is a round trip to QEMU, which makes Python imports crawl. The host
     # stage also exports / as 9p tag twmr_root; we mount that with
@@ -124,6 +151,7 @@ usage() {
 
 rwdirs=()
 overlays=()
+hostfwds=()
 memory="1G"
 cpus="1"
 timeout_s="600"
@@ -145,6 +173,8 @@ while [[ $# -gt 0 ]]; do
         --timeout=*) timeout_s="${1#*=}"; shift ;;
         --results) [[ $# -ge 2 ]] || usage; results="$2"; shift 2 ;;
         --results=*) results="${1#*=}"; shift ;;
+        --hostfwd) [[ $# -ge 2 ]] || usage; hostfwds+=("$2"); shift 2 ;;
+        --hostfwd=*) hostfwds+=("${1#*=}"); shift ;;
         --keep) keep=1; shift ;;
         --show-console) show_console=1; shift ;;
         --verbose|-v) verbose=1; shift ;;
@@ -156,6 +186,20 @@ done
 [[ $# -gt 0 ]] || { printf '%s: no command given\n' "$prog" >&2; usage; }
 [[ "$timeout_s" =~ ^[0-9]+([.][0-9]+)?$ ]] || die "--timeout wants seconds, got '$timeout_s'"
 note() { if [[ "$verbose" -eq 1 ]]; then printf '%s: %s\n' "$prog" "$*" >&2; fi; }
+# --hostfwd: dotted IPv4 addresses (QEMU's hostfwd takes no names), ports 1-65535, one guest address.
+ipv4='(25[0-5]|2[0-4][0-9]|1[0-9][0-9]|[1-9]?[0-9])([.](25[0-5]|2[0-4][0-9]|1[0-9][0-9]|[1-9]?[0-9])){3}'
+port_re='([1-9][0-9]{0,3}|[1-5][0-9]{4}|6[0-4][0-9]{3}|65[0-4][0-9]{2}|655[0-2][0-9]|6553[0-5])'
+guest_addr=""
+for f in "${hostfwds[@]}"; do
+    [[ "$f" =~ ^($ipv4):$port_re-($ipv4):$port_re$ ]] \
+        || die "--hostfwd wants HOSTADDR:HOSTPORT-GUESTADDR:GUESTPORT (IPv4 addresses, ports 1-65535), got '$f'"
+    g="${f#*-}"
+    g="${g%:*}"
+    [[ "$g" == 10.0.2.* && "$g" != 10.0.2.0 && "$g" != 10.0.2.2 && "$g" != 10.0.2.3 && "$g" != 10.0.2.255 ]] \
+        || die "--hostfwd: the guest address must be a free address of QEMU's user network 10.0.2.0/24 (e.g. 10.0.2.15), got '$g'"
+    [[ -z "$guest_addr" || "$guest_addr" == "$g" ]] || die "--hostfwd: one guest address for all forwards, got $guest_addr and $g"
+    guest_addr="$g"
+done
 
 # ---- kernel
 if [[ -n "${TWMR_VM_KERNEL:-}" ]]; then
@@ -198,7 +242,7 @@ if [[ -n "$results" ]]; then
     mkdir -p -- "$results"
     results="$(cd -- "$results" && pwd)"
     rm -f -- "$results/rc" "$results/rc.tmp" "$results/setup-failed" "$results/setup.log" \
-        "$results/stdout" "$results/stderr" "$results/timing"
+        "$results/stdout" "$results/stderr" "$results/timing" "$results/net"
     keep=1
 else
     results="$(mktemp -d "${TMPDIR:-/tmp}/twmr-vm.XXXXXX")"
@@ -235,6 +279,9 @@ abs_rwdirs=("$results")
 for d in "${rwdirs[@]}"; do abs_rwdirs+=("$(cd -- "$d" && pwd)"); done
 printf '%s\n' "${abs_rwdirs[@]}" >"$results/rwdirs"
 if [[ "${TWMR_VM_FASTFS:-1}" == 0 ]]; then echo 0; else echo 1; fi >"$results/fastfs"
+# The forwarded ports' NIC: a fixed, locally administered MAC by which the guest stage finds it.
+net_mac="52:54:00:74:77:01"
+if [[ -n "$guest_addr" ]]; then printf '%s %s\n' "$net_mac" "$guest_addr" >"$results/net"; fi
 
 # ---- boot
 vng_args=(--run "$vmlinuz" --disable-kvm --force-9p --memory "$memory" --verbose)
@@ -245,7 +292,13 @@ for d in "${overlays[@]}"; do vng_args+=(--overlay-rwdir "$(cd -- "$d" && pwd)")
 vng_args+=(--exec "bash $self --in-guest $results")
 # A second, cacheable export of / for the guest's fastfs (see the guest
 # stage). vng wants --qemu-opts last.
-vng_args+=(--qemu-opts="-virtfs local,path=/,mount_tag=twmr_root,security_model=none,readonly=on,multidevs=remap")
+qemu_opts="-virtfs local,path=/,mount_tag=twmr_root,security_model=none,readonly=on,multidevs=remap"
+if [[ -n "$guest_addr" ]]; then
+    netdev="user,id=twmrnet,restrict=on"
+    for f in "${hostfwds[@]}"; do netdev+=",hostfwd=tcp:$f"; done
+    qemu_opts+=" -netdev $netdev -device virtio-net-pci,netdev=twmrnet,mac=$net_mac"
+fi
+vng_args+=(--qemu-opts="$qemu_opts")
 
 note "kernel $vmlinuz"
 note "results $results"

@@ -22,8 +22,9 @@ from twmr.commands._common import (
 from twmr.control.designfile import load_design
 from twmr.errors import UsageError
 from twmr.hil import guest as guest
+from twmr.hil.liveview import ADVERTISE_ENV
 from twmr.hil.loop import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, scenario_design
-from twmr.hil.vm import _check_channel
+from twmr.hil.vm import GUEST_NET_ADDR, PortForward, _check_channel, check_listen, forward_port
 from twmr.report.tables import COLUMNS, THESIS_TABLES
 from twmr.sim.continuous import warn_design_eta
 from twmr.sim.mcsample import load_sample
@@ -57,7 +58,11 @@ def register(sub: argparse._SubParsersAction) -> None:
             "  twmr hil case3-matched --interface slcan --channel /dev/ttyACM0 --bitrate 500000 --no-firmware\n"
             "  twmr hil case3-matched --record out/run.mcap   # open in Foxglove / PlotJuggler\n"
             "  twmr hil case3-matched --mode realtime --live   # watch it: Foxglove, ws://127.0.0.1:8765\n"
+            "  twmr hil case3-matched --live 9000 --live-host 0.0.0.0   # watched from another machine\n"
             "  twmr hil case3-matched --duration 3 --faults drop=0.01,burst=40ms@2s --seed 7 --log out/f.log\n\n"
+            "live view in the vcan guest: --live serves inside the guest, and QEMU forwards --live-host:PORT\n"
+            "on this machine to it (user-mode networking, restricted: the guest reaches nothing else); the port\n"
+            "is checked here before the guest boots, and the link printed names this machine's address.\n\n"
             "faults (docs/faults.md): --faults SPEC injects them between the host and the bus (lockstep only);\n"
             "the firmware model then predicts every frame the firmware sends, and the report counts what\n"
             "was injected, what the firmware and the host rejected, false accepts, time to FAULT.\n"
@@ -89,9 +94,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", type=Path, metavar="F.mcap",
                    help="MCAP recording for Foxglove/PlotJuggler: frames, signals, state, torques, s, events")
     p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
-                   help="serve the run live over the Foxglove WebSocket protocol (default port 8765)")
-    p.add_argument("--live-host", default="127.0.0.1", metavar="ADDR",
-                   help="address the live view binds to (default 127.0.0.1: this machine only)")  # fmt: skip
+                   help="serve the run live over the Foxglove WebSocket protocol (default port 8765; 0: any free one)")
+    p.add_argument("--live-host", default=None, metavar="ADDR",
+                   help="IP address the live view listens on (default 127.0.0.1: this machine only; 0.0.0.0: "
+                   "every interface); with the guest, the address on this machine forwarded to it")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below and docs/faults.md)")
     p.add_argument("--seed", type=seed_type, default=DEFAULT_SEED,
@@ -117,10 +123,24 @@ def _needs_vm(args: argparse.Namespace) -> bool:
     return guest.needs_vm(args.vm, args.interface, args.channel)
 
 
-def _in_guest(args: argparse.Namespace, argv: list[str]) -> int:
-    """Re-run this command inside the guest; outputs come back through a shared folder."""
+def _in_guest(args: argparse.Namespace, argv: list[str], live: PortForward | None) -> int:
+    """Re-run this command inside the guest; outputs come back through a shared folder.
+
+    With ``live``, the guest's view listens on its NIC (``GUEST_NET_ADDR``), the one address the forwarded
+    connections arrive at (QEMU's user network reaches the guest only through the forwards), and announces
+    the host's end of the forward, which is what a viewer opens.
+    """
     outputs = {opt: getattr(args, opt[2:].replace("-", "_")) for opt in _OUTPUTS}
-    report = guest.run_command_in_guest("hil", argv, outputs)
+    forwards: list[PortForward] = []
+    env: dict[str, str] = {}
+    if live is not None:
+        argv = [*_strip_live(argv), "--live", str(live.guest_port), "--live-host", GUEST_NET_ADDR]
+        forwards.append(live)
+        env[ADVERTISE_ENV] = f"{live.host_addr}:{live.host_port}"
+        print(f"twmr: live view: {live.host_addr}:{live.host_port} here is forwarded to the guest's port "
+              f"{live.guest_port} (QEMU user-mode networking); the link follows once the run starts",
+              file=sys.stderr)  # fmt: skip
+    report = guest.run_command_in_guest("hil", argv, outputs, forwards=forwards, env=env)
     _print_report(args, report, [p for p in outputs.values() if p is not None])
     return _status(report)
 
@@ -271,6 +291,10 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("--faults needs a firmware the runner starts (--no-firmware is a board on the bus)")
     if args.live is not None and not 0 <= args.live <= 65535:
         raise UsageError(f"--live {args.live}: a TCP port is 0-65535 (0: any free one)")
+    if args.live_host is not None and args.live is None:
+        raise UsageError("--live-host needs --live [PORT]")
+    if args.live_host is None:
+        args.live_host = "127.0.0.1"
     if args.sample is not None:  # the whole sample is read and checked here, before any build or guest boot
         if args.faults is not None:
             raise UsageError("--sample and --faults cannot be combined")
@@ -280,16 +304,23 @@ def run(args: argparse.Namespace) -> int:
         print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
     if _needs_vm(args):
-        if args.live is not None:
-            raise UsageError("--live inside the vcan guest would serve inside the guest (its port is not forwarded "
-                             "here): use it where the bus is (a kernel with CAN, a bench board), or run "
-                             "'twmr hil --live' inside hil/vm/run-in-guest.sh")  # fmt: skip
+        forward = None
+        if args.live is not None:  # checked here, before the build and the boot: free, local, IPv4
+            try:
+                forward = forward_port(args.live_host, args.live)
+            except ValueError as exc:
+                raise UsageError(f"--live {args.live} --live-host {args.live_host}: {exc}") from None
         if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
             # Build on the host: a compiler inside the emulated guest is slow.
             print(f"twmr: firmware: building (or reusing) the build of {df.source}", file=sys.stderr)
             print(f"twmr: firmware: {firmware_for(scenario_design(df, scenario(args.scenario)))}", file=sys.stderr)
         argv = [a for a in sys.argv[2:]] if sys.argv[1:2] == ["hil"] else _rebuild_argv(args)
-        return _in_guest(args, _strip_vm(argv))
+        return _in_guest(args, _strip_vm(argv), forward)
+    if args.live is not None and not args.build_only:
+        try:
+            check_listen(args.live_host, args.live)
+        except ValueError as exc:
+            raise UsageError(f"--live {args.live} --live-host {args.live_host}: {exc}") from None
     warn_design_eta(load_design(args.design), args.plant, [args.scenario])  # eq. 4.45 vs this scenario
     if guest.progress_wanted():
         dur = f"{args.duration:g} s" if args.duration else f"{scenario(args.scenario).duration_s:g} s (the scenario's)"
@@ -348,6 +379,26 @@ def _status_line(res: HilResult, report: dict) -> int:
 def _strip_vm(argv: list[str]) -> list[str]:
     # Outputs are redirected to the shared folder by _in_guest.
     return guest.strip_options(argv, ("--vm", "--result-file", *_OUTPUTS))
+
+
+def _strip_live(argv: list[str]) -> list[str]:
+    """``argv`` without ``--live [PORT]`` and ``--live-host ADDR`` (``--live`` takes its port only when one follows)."""
+    out: list[str] = []
+    it = iter(range(len(argv)))
+    for i in it:
+        a = argv[i]
+        if a == "--live":
+            nxt = argv[i + 1] if i + 1 < len(argv) else ""
+            if nxt.lstrip("-").isdigit():  # argparse took it as the port (a negative one was refused before)
+                next(it, None)
+            continue
+        if a.startswith("--live=") or a.startswith("--live-host="):
+            continue
+        if a == "--live-host":
+            next(it, None)
+            continue
+        out.append(a)
+    return out
 
 
 def _rebuild_argv(args: argparse.Namespace) -> list[str]:

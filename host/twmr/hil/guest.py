@@ -14,7 +14,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -140,6 +140,8 @@ def run_command_in_guest(
     *,
     timeout_s: float = 1800.0,
     folders: Mapping[str, Path] | None = None,
+    forwards: Sequence[vm.PortForward] = (),
+    env: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """Run ``twmr COMMAND ARGV`` in the guest and return its JSON result; copy ``outputs`` back.
 
@@ -147,8 +149,9 @@ def run_command_in_guest(
     the guest writes it into the shared folder, this copies it to the asked path (the command checked
     its folder before). ``argv`` must not contain ``--vm``, ``--result-file`` or the output options
     (see ``strip_options``). ``folders`` does the same for output folders (``--out DIR``): the folder
-    is replaced by the guest's as a whole. The guest command's progress (stderr) streams to ours while
-    it runs; the shared folder is removed however this ends (Ctrl-C included).
+    is replaced by the guest's as a whole. ``forwards`` are host ports forwarded into the guest
+    (``vm.run_in_guest``), ``env`` extra variables for the guest command. The guest command's progress
+    (stderr) streams to ours while it runs; the shared folder is removed however this ends (Ctrl-C included).
     """
     try:
         vm.ensure_installed()
@@ -168,13 +171,15 @@ def run_command_in_guest(
             guest_argv += [opt, str(shared[opt])]
         print(f"twmr: this kernel has no CAN support; running inside the vcan guest kernel ({boot_estimate()})",
               file=sys.stderr)  # fmt: skip
-        env = {
+        guest_env = {
+            **(env or {}),
             PROGRESS_ENV: "1",
             "TQDM_MININTERVAL": "2",  # a bar frame every 2 s is enough through 9p
-            "TWMR_VM_ENV": " ".join(filter(None, (os.environ.get("TWMR_VM_ENV"), "TQDM_MININTERVAL"))),
+            "TWMR_VM_ENV": " ".join(filter(None, (os.environ.get("TWMR_VM_ENV"), "TQDM_MININTERVAL", *(env or {})))),
         }
         try:
-            r = vm.run_in_guest(guest_argv, rwdirs=[out], timeout_s=timeout_s, env=env, progress=_Relay())
+            r = vm.run_in_guest(guest_argv, rwdirs=[out], timeout_s=timeout_s, env=guest_env, progress=_Relay(),
+                                forwards=forwards)  # fmt: skip
         except vm.VmError as exc:
             raise HilError(str(exc)) from exc
         if not result.exists():

@@ -17,16 +17,20 @@ Foxglove app link for it. It speaks the WebSocket subprotocol ``SUBPROTOCOL``
 (``foxglove.sdk.v1``), the name the Foxglove app, Lichtblick and PlotJuggler's
 Foxglove Bridge client offer today; no foxglove-sdk release answers the old name
 ``foxglove.websocket.v1`` (README, "Which subprotocol", has the sources).
-Inside the vcan guest the server runs inside the guest (see the README,
-"Watching a run live").
+Inside the vcan guest the server runs inside the guest, bound to the guest's
+NIC address (``vm.GUEST_NET_ADDR``), and the host forwards a port of its own
+to it (QEMU user-mode networking, ``vm.forward_port``); the host names that
+address in ``ADVERTISE_ENV``, and the view announces it, not its own.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
+import urllib.parse
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -37,6 +41,9 @@ from twmr.wire import protocol as proto_mod
 
 #: The WebSocket subprotocol foxglove-sdk's server accepts (its handshake refuses any other with HTTP 400).
 SUBPROTOCOL = "foxglove.sdk.v1"
+#: ``ADDR:PORT`` where a viewer reaches this server when it is not the address it binds (set by the host for a
+#: view inside the vcan guest: the host's end of the forwarded port); the announced URL names it.
+ADVERTISE_ENV = "TWMR_LIVE_ADVERTISE"
 
 
 class LiveView(Sink):
@@ -77,6 +84,7 @@ class LiveView(Sink):
             raise UsageError(f"cannot serve the live view on {host}:{port}: {exc}") from exc
         self.host = host
         self.port = int(self.server.port)
+        self.forwarded_from = os.environ.get(ADVERTISE_ENV) or None
         codec = proto_mod.protocol()
         self.channels = {t: foxglove.Channel(t, schema=s, context=self.ctx) for t, s in all_schemas(codec).items()}
         self.codec = codec
@@ -95,12 +103,30 @@ class LiveView(Sink):
         self._thread = threading.Thread(target=self._run, name="twmr-liveview", daemon=True)
         self._thread.start()
         if announce:
-            print(f"twmr: live view on ws://{host}:{self.port} — open {self.url}", file=sys.stderr, flush=True)
+            where = f"ws://{self.address}"
+            if self.forwarded_from:
+                where += f" (forwarded to the guest's {host}:{self.port})"
+            print(f"twmr: live view on {where} — open {self.url}", file=sys.stderr, flush=True)
+
+    @property
+    def address(self) -> str:
+        """``ADDR:PORT`` a viewer connects to: the bound one, or the host's end of a forward (``ADVERTISE_ENV``)."""
+        host = f"[{self.host}]" if ":" in self.host else self.host  # an IPv6 literal, as URLs write it
+        return self.forwarded_from or f"{host}:{self.port}"
 
     @property
     def url(self) -> str:
-        """The Foxglove app link that opens this server as a data source."""
-        return str(self.server.app_url() or f"ws://{self.host}:{self.port}")
+        """The Foxglove app link that opens this server (at ``address``) as a data source."""
+        ws = f"ws://{self.address}"
+        app = self.server.app_url()
+        if app is None:
+            return ws
+        if not self.forwarded_from:
+            return str(app)
+        # The SDK's link names the bound address; keep its form, point its ds.url at the forward.
+        parts = urllib.parse.urlsplit(app)
+        query = [(k, ws if k == "ds.url" else v) for k, v in urllib.parse.parse_qsl(parts.query)]
+        return urllib.parse.urlunsplit(parts._replace(query=urllib.parse.urlencode(query)))
 
     # ------------------------------------------------------------ loop side ----
     def open(self, t0_s: float) -> None:

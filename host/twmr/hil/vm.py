@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import ipaddress
 import os
 import re
 import shutil
@@ -12,13 +14,18 @@ import sysconfig
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 __all__ = [
     "GUEST_FAILED",
+    "GUEST_NET_ADDR",
     "IN_GUEST_ENV",
+    "PortForward",
     "VmError",
+    "check_listen",
     "ensure_installed",
+    "forward_port",
     "host_has_can",
     "in_guest",
     "run_in_guest",
@@ -35,6 +42,10 @@ IN_GUEST_ENV = "TWMR_IN_GUEST"
 #: Linux network interfaces as seen by sysfs (a module attribute so tests can
 #: point it elsewhere).
 SYS_CLASS_NET = Path("/sys/class/net")
+
+#: The guest's address on QEMU's user-mode network (10.0.2.0/24, whose first DHCP lease is .15): where
+#: run-in-guest.sh's ``--hostfwd`` connections arrive, and so what a server in the guest binds to.
+GUEST_NET_ADDR = "10.0.2.15"
 
 _IFF_UP = 0x1
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")  # Linux IFNAMSIZ - 1
@@ -113,6 +124,67 @@ def vcan_setup_commands(channel: str = "vcan0", *, sudo: bool = True) -> list[st
     ]
 
 
+@dataclass(frozen=True)
+class PortForward:
+    """A TCP port of the host forwarded into the guest: QEMU listens on ``host_addr:host_port`` and connects
+    to ``GUEST_NET_ADDR:guest_port`` (user-mode networking's hostfwd; run-in-guest.sh ``--hostfwd``)."""
+
+    host_addr: str
+    host_port: int
+    guest_port: int
+
+    @property
+    def spec(self) -> str:
+        """The ``--hostfwd`` argument of run-in-guest.sh (QEMU's hostfwd syntax, minus the ``tcp:``)."""
+        return f"{self.host_addr}:{self.host_port}-{GUEST_NET_ADDR}:{self.guest_port}"
+
+
+def check_listen(addr: str, port: int) -> int:
+    """Check that a TCP server can listen on ``addr:port`` here (a free port, a local address); return the
+    port (``port`` 0: a free one, picked now). Raises ``ValueError`` saying why not.
+
+    ``addr`` is an IP address or ``localhost``: no name lookups (a slow resolver must not stall a check).
+    Binds with SO_REUSEADDR, as servers do, so a port left in TIME_WAIT counts as free. Another program
+    can still take the port before the server binds it; the server then fails in its own words.
+    """
+    if not 0 <= port <= 65535:
+        raise ValueError(f"{port}: a TCP port is 0-65535 (0: any free one)")
+    try:
+        ip = ipaddress.ip_address("127.0.0.1" if addr == "localhost" else addr)
+    except ValueError:
+        raise ValueError(f"{addr!r} is not an IP address (e.g. 127.0.0.1, 0.0.0.0, ::1)") from None
+    family = socket.AF_INET6 if ip.version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((str(ip), port))
+            s.listen()
+        except OSError as exc:
+            why = {
+                errno.EADDRINUSE: "the port is in use (another live view?)",
+                errno.EADDRNOTAVAIL: "not an address of this machine",
+                errno.EACCES: "ports below 1024 need root",
+            }.get(exc.errno or 0, exc.strerror or str(exc))
+            raise ValueError(f"cannot listen on {ip}:{port} here: {why}") from None
+        return int(s.getsockname()[1])
+
+
+def forward_port(host_addr: str, port: int) -> PortForward:
+    """The forward of ``host_addr:port`` on the host to the same port in the guest, checked now (before a
+    boot): the host side must be able to listen there (``check_listen``; port 0 picks a free one), and be
+    IPv4, which is all QEMU's hostfwd listens on. Raises ``ValueError`` saying why not."""
+    if host_addr == "localhost":
+        host_addr = "127.0.0.1"
+    try:
+        ip = ipaddress.ip_address(host_addr)
+    except ValueError:
+        ip = None  # check_listen says what is wrong with it
+    if ip is not None and ip.version != 4:
+        raise ValueError("QEMU forwards the guest's port and listens on IPv4 addresses only")
+    free = check_listen(host_addr, port)
+    return PortForward(host_addr, free, free)
+
+
 def in_guest() -> bool:
     """True inside a command started by hil/vm/run-in-guest.sh."""
     return os.environ.get(IN_GUEST_ENV) == "1"
@@ -146,6 +218,7 @@ def run_in_guest(
     capture: bool = True,
     check_vm: bool = True,
     progress: Callable[[str], None] | None = None,
+    forwards: Sequence[PortForward] = (),
 ) -> subprocess.CompletedProcess[str]:
     """Run `argv` in a fresh guest with vcan0/vcan1 up; return its result.
 
@@ -154,7 +227,9 @@ def run_in_guest(
     os.environ). Only the `rwdirs` folders keep its writes. Its exit status
     and output come back in the CompletedProcess. With `check_vm`, a guest
     that never reported an exit status (boot failure, timeout) raises
-    VmError instead of returning GUEST_FAILED.
+    VmError instead of returning GUEST_FAILED. Each of ``forwards`` is a
+    host port QEMU forwards to the guest (whose NIC then has
+    GUEST_NET_ADDR); without them the guest has no network.
 
     With ``progress``, the command's stderr is streamed while the guest runs: ``progress`` gets every
     chunk the command writes to it (its progress lines and bars, as written), plus one line when the
@@ -170,6 +245,8 @@ def run_in_guest(
     cmd += ["--memory", memory, "--timeout", f"{timeout_s:g}"]
     if cpus is not None:
         cmd += ["--cpus", str(cpus)]
+    for f in forwards:
+        cmd += ["--hostfwd", f.spec]
     if progress is not None:
         return _run_streaming([*cmd, "--", *argv], timeout_s, cwd, _vm_env(env), check_vm, progress)
     cmd += ["--", *argv]
