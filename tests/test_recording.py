@@ -290,6 +290,43 @@ def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> N
     assert lv.published >= 50
 
 
+
+def test_the_live_view_decodes_only_what_a_client_subscribes_to() -> None:
+    """A layout's client (the shipped one: /hil/*, no /can/*) costs no cantools decode of the sensor frames;
+    the frames that feed the mode and event topics are decoded all the same; a /can/<Message> topic alone
+    streams its signals."""
+    lv = LiveView(0, announce=False, max_rate_hz=0)  # no rate limit: every record counts
+    decoded: list[int] = []
+    frame = lv.decoder.frame
+
+    def counting(t_s: float, bus_s: float, fid: int, data: bytes, is_rx: bool) -> list:
+        decoded.append(fid)
+        return frame(t_s, bus_s, fid, data, is_rx)
+
+    lv.decoder.frame = counting  # type: ignore[method-assign]
+    rec = Recorder(None, META, sinks=[lv])
+    stop = threading.Event()
+
+    def feed() -> None:
+        while not stop.is_set():
+            synthetic_run(rec, steps=20)
+            time.sleep(0.01)
+
+    imu = f"/can/{proto.protocol().db.get_message_by_frame_id(proto.SENSOR_IDS[0]).name}"
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        _channels, got = asyncio.run(_watch(lv.port, {TOPIC_STATE, TOPIC_EVENTS}, 40))
+        assert got[TOPIC_STATE] and got[TOPIC_EVENTS]
+        assert decoded and set(decoded) <= {proto.HOST_COMMAND_ID, proto.FW_STATUS_ID, proto.FW_REJECTS_ID}
+        _channels, got = asyncio.run(_watch(lv.port, {imu}, 10))
+        assert {"bus_time"} < set(got[imu][0])  # its signals, decoded
+    finally:
+        stop.set()
+        feeder.join(10)
+        rec.close()
+    assert proto.SENSOR_IDS[0] in decoded
+
 def test_the_live_view_refuses_the_old_subprotocol_name_alone() -> None:
     """The fact README "Which subprotocol" documents: foxglove-sdk's handshake answers a client that offers
     only ``foxglove.websocket.v1`` (old Foxglove Studio releases; Lichtblick before its PR #819) with HTTP 400.

@@ -10,7 +10,10 @@ SDK's channels, whose server itself drops the oldest message per client
 when a client's backlog fills. When no client is subscribed, the thread
 discards the records without decoding them, and it publishes at most
 ``max_rate_hz`` steps (and frames per CAN ID) per simulated second: the
-full-rate record is the MCAP file's job.
+full-rate record is the MCAP file's job. Records whose topics no client
+subscribes to are not decoded either (a Foxglove layout subscribes to the
+topics its panels show; the shipped one to no ``/can/*`` topic), since in
+the one-vCPU guest the publisher's CPU is the loop's (``cpu_s`` counts it).
 
 The server binds to 127.0.0.1 unless told otherwise; ``url`` is the
 Foxglove app link for it. It speaks the WebSocket subprotocol ``SUBPROTOCOL``
@@ -36,7 +39,19 @@ from pathlib import Path
 from typing import Any
 
 from twmr.errors import UsageError
-from twmr.hil.recording import Decoder, Recorder, Sink, _FrameRec, _StepRec, all_schemas
+from twmr.hil.recording import (
+    TOPIC_FRAMES,
+    TOPIC_REFERENCE,
+    TOPIC_SLIDING,
+    TOPIC_STATE,
+    TOPIC_TORQUE,
+    Decoder,
+    Recorder,
+    Sink,
+    _FrameRec,
+    _StepRec,
+    all_schemas,
+)
 from twmr.wire import protocol as proto_mod
 
 #: The WebSocket subprotocol foxglove-sdk's server accepts (its handshake refuses any other with HTTP 400).
@@ -88,6 +103,7 @@ class LiveView(Sink):
         codec = proto_mod.protocol()
         self.channels = {t: foxglove.Channel(t, schema=s, context=self.ctx) for t, s in all_schemas(codec).items()}
         self.codec = codec
+        self._raw = [self.channels[TOPIC_FRAMES]]
         self.decoder = Decoder(codec)
         self.t0_s = time.time()
         self.queue: deque[tuple[str, Any]] = deque()
@@ -98,6 +114,15 @@ class LiveView(Sink):
         self._last_t: dict[object, float] = {}
         self._always = {proto_mod.HOST_COMMAND_ID, proto_mod.FW_STATUS_ID, proto_mod.FW_REJECTS_ID}
         self.published = 0
+        self.cpu_s = 0.0  #: CPU time of the publisher thread so far (time.thread_time)
+        self._step_topics = [self.channels[t] for t in (TOPIC_STATE, TOPIC_REFERENCE, TOPIC_TORQUE, TOPIC_SLIDING)]
+        # A frame's own topics: the raw one and its decoded signals (the Decoder's names); the _always IDs
+        # also feed the mode and event topics, so they are decoded whoever listens.
+        self._frame_topics = {
+            m.frame_id: [self.channels[TOPIC_FRAMES], *([self.channels[f"/can/{n}"]] if f"/can/{n}" in self.channels
+                                                        else [])]
+            for n, m in codec.messages.items()
+        }  # fmt: skip
         self._last_ns = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="twmr-liveview", daemon=True)
@@ -155,6 +180,10 @@ class LiveView(Sink):
     def _subscribed(self) -> bool:
         return any(ch.has_sinks() for ch in self.channels.values())
 
+    @staticmethod
+    def _wanted(channels: list[Any]) -> bool:
+        return any(ch.has_sinks() for ch in channels)
+
     def _due(self, key: object, t: float) -> bool:
         """Rate limit: is a record of ``key`` at simulated time ``t`` due (``max_rate_hz``)?"""
         last = self._last_t.get(key)
@@ -172,13 +201,15 @@ class LiveView(Sink):
             return
         if kind == "f":
             t_sim, bus, fid, data, is_rx = rec
+            if fid not in self._always and not self._wanted(self._frame_topics.get(fid, self._raw)):
+                return
             t = bus - self.t0_s if t_sim is None else t_sim
             if fid not in self._always and not self._due(fid, t):
                 return
             msgs = self.decoder.frame(t, bus, fid, data, is_rx)
         elif kind == "s":
             t = rec[0]
-            if not self._due("step", t):
+            if not self._wanted(self._step_topics) or not self._due("step", t):
                 return
             msgs = self.decoder.step(rec)
         else:
@@ -205,7 +236,9 @@ class LiveView(Sink):
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
+            c0 = time.thread_time()
             self._drain()
+            self.cpu_s += time.thread_time() - c0
         self._drain()
 
     def close(self) -> None:
