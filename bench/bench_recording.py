@@ -21,8 +21,12 @@ machine's load of the moment hits all of them alike:
   file in the shared folder), so the other runs see no connection attempts.
   ``--client guest`` runs the client in the guest, beside the loop.
 
-It prints the median steps/s of each, the cost in % of the baseline, and the
-load average (``/proc/loadavg``) before and after (the guest's and the host's).
+It prints the median steps/s of each, the cost in % of the baseline (from the
+medians, and the median of each round's own ratio to its plain run), the live
+view's publisher CPU time in % of the run's wall time (``LiveView.cpu_s``), and
+the load average (``/proc/loadavg``) before and after (the guest's and the
+host's). ``live`` subscribes to every channel; ``live-layout`` to the topics
+of the shipped Foxglove layout, as Foxglove does when it opens the view with it.
 """
 
 from __future__ import annotations
@@ -251,6 +255,13 @@ def measure(scenario: str, duration_s: float, repeats: int, channel: str,
         "median_steps_per_s": med,
         "cost_pct": {k: 100 * (1 - med[k] / med["plain"]) for k in runs if k != "plain"},
         "cost_pct_paired_median": paired,
+        # The publisher thread's own CPU time in % of the run's wall time: what the view takes from the loop's
+        # one vCPU, read directly (not by difference of two noisy throughputs).
+        "publisher_cpu_pct_of_wall_median": {
+            k: statistics.median(100 * r["publisher_cpu_s"] / r["wall_s"] for r in v)
+            for k, v in runs.items()
+            if v and "publisher_cpu_s" in v[0]
+        },
         "live_layout_topics": layout_topics(),
         "record_close_s": statistics.median(r["total_s"] - r["wall_s"] for r in runs["record"]),
         "runs": runs,

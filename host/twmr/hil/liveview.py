@@ -192,16 +192,19 @@ class LiveView(Sink):
         self._last_t[key] = t
         return True
 
-    def _publish(self, item: tuple[str, Any]) -> None:
+    def _publish(self, item: tuple[str, Any], frame_ids: set[int] | None = None, steps: bool = True) -> None:
+        """Decode and send one queued record. ``frame_ids``: the IDs whose frames some client wants (None: all);
+        ``steps``: whether one wants the step topics (both found once per drain: see ``_drain``)."""
         kind, rec = item
         if kind == "F":
             t_sim, records = rec
             for bus, fid, data, is_rx in records:
-                self._publish(("f", (t_sim, bus, fid, data, is_rx)))
+                if frame_ids is None or fid in frame_ids:
+                    self._publish(("f", (t_sim, bus, fid, data, is_rx)))
             return
         if kind == "f":
             t_sim, bus, fid, data, is_rx = rec
-            if fid not in self._always and not self._wanted(self._frame_topics.get(fid, self._raw)):
+            if frame_ids is not None and fid not in frame_ids:
                 return
             t = bus - self.t0_s if t_sim is None else t_sim
             if fid not in self._always and not self._due(fid, t):
@@ -209,7 +212,7 @@ class LiveView(Sink):
             msgs = self.decoder.frame(t, bus, fid, data, is_rx)
         elif kind == "s":
             t = rec[0]
-            if not self._wanted(self._step_topics) or not self._due("step", t):
+            if not steps or not self._due("step", t):
                 return
             msgs = self.decoder.step(rec)
         else:
@@ -228,9 +231,14 @@ class LiveView(Sink):
         if not self._subscribed():
             q.clear()  # nobody watches: nothing to decode
             return
+        # Who wants what, once per drain rather than per record (each check is a call into the SDK, and a
+        # step brings five frames). Frames of IDs outside the DBC appear on the raw topic only.
+        frame_ids = {fid for fid, chs in self._frame_topics.items() if self._wanted(chs)} | self._always
+        wanted = None if self._wanted(self._raw) else frame_ids
+        steps = self._wanted(self._step_topics)
         n = len(q)
         for _ in range(n):
-            self._publish(q.popleft())
+            self._publish(q.popleft(), wanted, steps)
         if n:
             self.server.broadcast_time(self._last_ns)
 
