@@ -26,7 +26,9 @@ medians, and the median of each round's own ratio to its plain run), the live
 view's publisher CPU time in % of the run's wall time (``LiveView.cpu_s``), and
 the load average (``/proc/loadavg``) before and after (the guest's and the
 host's). ``live`` subscribes to every channel; ``live-layout`` to the topics
-of the shipped Foxglove layout, as Foxglove does when it opens the view with it.
+of the shipped Foxglove layout, as Foxglove does when it opens the view with it;
+``live-idle`` serves the view with no client (the server's and the publisher's
+fixed cost).
 """
 
 from __future__ import annotations
@@ -149,8 +151,9 @@ def layout_topics() -> list[str]:
     return [t for t in all_schemas(proto.protocol()) if f'"{t}.' in text or f'"{t}"' in text]
 
 
-#: The configurations, interleaved: kind -> the live client's topics (None: no live view; "all": every channel).
-KINDS: dict[str, object] = {"plain": None, "record": None, "live": "all", "live-layout": "layout"}
+#: The configurations, interleaved: kind -> the live client's topics (None: no live view; "all": every channel;
+#: "idle": the view serves, no client connects).
+KINDS: dict[str, object] = {"plain": None, "record": None, "live-idle": "idle", "live": "all", "live-layout": "layout"}
 
 
 class _Spy:
@@ -180,9 +183,13 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
     kw: dict[str, object] = {}
     sub = None
     live = KINDS[kind] is not None
-    topics = None if KINDS[kind] in (None, "all") else layout_topics()
+    topics = None if KINDS[kind] in (None, "all", "idle") else layout_topics()
     if kind == "record":
         kw["record_path"] = tmp / "bench.mcap"
+    elif KINDS[kind] == "idle":
+        kw["live_port"] = host_client[0] if host_client is not None else 0
+        if host_client is not None:
+            kw["live_host"] = host_client[1]
     elif live and host_client is not None:
         port, bind, shared, run = host_client
         kw["live_port"], kw["live_host"] = port, bind
@@ -200,7 +207,7 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
     try:
         res = run_hil(scenario, channel=channel, duration_s=duration_s, timeout_s=10.0, **kw)  # type: ignore[arg-type]
     finally:
-        if live and host_client is not None:
+        if live and host_client is not None and KINDS[kind] != "idle":
             (host_client[2] / "live-on").unlink(missing_ok=True)
     total = time.monotonic() - t0
     out = {"steps_per_s": res.steps / res.wall_s, "wall_s": res.wall_s, "total_s": total, "mismatches": res.mismatches}
@@ -311,7 +318,7 @@ def main() -> int:
         result["host_loadavg_before"] = host_load_before
         result["host_loadavg_after"] = _load()
         if sub is not None:  # what the host's client received in each live run
-            for kind in ("live", "live-layout"):
+            for kind in ("live", "live-layout"):  # live-idle has no client
                 for i, run in enumerate(result["runs"][kind]):
                     f = out / f"sub-{kind}-{i}.json"
                     run.update(json.loads(f.read_text()) if f.exists() else {"messages": 0})

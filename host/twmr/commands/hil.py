@@ -382,7 +382,10 @@ def _strip_vm(argv: list[str]) -> list[str]:
 
 
 def _strip_live(argv: list[str]) -> list[str]:
-    """``argv`` without ``--live [PORT]`` and ``--live-host ADDR`` (``--live`` takes its port only when one follows)."""
+    """``argv`` without ``--live [PORT]`` and ``--live-host ADDR`` (``--live`` takes its port only when one follows).
+
+    Tidiness, not safety: the guest's ``--live``/``--live-host`` are appended after these and win in argparse,
+    abbreviations (``--live-h``) included."""
     out: list[str] = []
     it = iter(range(len(argv)))
     for i in it:
