@@ -152,8 +152,13 @@ def layout_topics() -> list[str]:
 
 
 #: The configurations, interleaved: kind -> the live client's topics (None: no live view; "all": every channel;
-#: "idle": the view serves, no client connects).
-KINDS: dict[str, object] = {"plain": None, "record": None, "live-idle": "idle", "live": "all", "live-layout": "layout"}
+#: "idle": the view serves, no client connects). ``--kinds`` picks some.
+KINDS: dict[str, object] = {"plain": None, "record": None, "live-idle": "idle", "live": "all", "live-layout": "layout",
+                            "live-layout-4hz": "layout", "live-layout-20hz": "layout"}  # fmt: skip
+#: The publisher's wake-up period of a configuration, where it is not LiveView's default (``period_s``).
+#: live-layout-4hz measured 0.25 s when the default was 0.05 s (20 Hz); it is now the default, and
+#: live-layout-20hz is the old one.
+PERIOD_S = {"live-layout-4hz": 0.25, "live-layout-20hz": 0.05}
 
 
 class _Spy:
@@ -163,11 +168,15 @@ class _Spy:
         from twmr.hil import liveview
 
         self.views: list[object] = []
+        self.period_s: float | None = None  #: the next LiveView's period_s (None: its default)
         base = liveview.LiveView
         views = self.views
+        spy = self
 
         class Kept(base):  # type: ignore[misc, valid-type]
             def __init__(self, *a: object, **kw: object) -> None:
+                if spy.period_s is not None:
+                    kw["period_s"] = spy.period_s
                 super().__init__(*a, **kw)
                 views.append(self)
 
@@ -183,6 +192,8 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
     kw: dict[str, object] = {}
     sub = None
     live = KINDS[kind] is not None
+    if spy is not None:
+        spy.period_s = PERIOD_S.get(kind)
     topics = None if KINDS[kind] in (None, "all", "idle") else layout_topics()
     if kind == "record":
         kw["record_path"] = tmp / "bench.mcap"
@@ -228,7 +239,8 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
 
 
 def measure(scenario: str, duration_s: float, repeats: int, channel: str,
-            host_client: tuple[int, str, Path] | None = None) -> dict[str, object]:  # fmt: skip
+            host_client: tuple[int, str, Path] | None = None,
+            kinds: tuple[str, ...] = tuple(KINDS)) -> dict[str, object]:  # fmt: skip
     from twmr.control.designfile import load_design
     from twmr.hil.loop import firmware_for, scenario_design
     from twmr.sim.scenarios import scenario as get
@@ -236,7 +248,7 @@ def measure(scenario: str, duration_s: float, repeats: int, channel: str,
     firmware_for(scenario_design(load_design(), get(scenario)))
     tmp = Path(tempfile.mkdtemp(prefix="bench-rec-"))
     load_before = _load()
-    runs: dict[str, list[dict[str, float]]] = {k: [] for k in KINDS}
+    runs: dict[str, list[dict[str, float]]] = {k: [] for k in kinds}
     spy = _Spy()
     one("plain", scenario, 0.5, channel, tmp)  # warm-up: imports, page cache
     for i in range(repeats):
@@ -284,18 +296,24 @@ def main() -> int:
     ap.add_argument("--client", choices=("host", "guest"), default="host",
                     help="inside the guest: the live client on the host through the forwarded port (default), "
                     "or in the guest beside the loop")  # fmt: skip
+    ap.add_argument("--kinds", default=",".join(KINDS),
+                    help=f"configurations to interleave, comma-separated (default all: {', '.join(KINDS)}); "
+                    "plain, the baseline, must be one")  # fmt: skip
     ap.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--host-client", nargs=3, metavar=("PORT", "BIND", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    kinds = tuple(args.kinds.split(","))
+    if "plain" not in kinds or not set(kinds) <= set(KINDS):
+        ap.error(f"--kinds: some of {', '.join(KINDS)}, plain among them")
     if vm.in_guest() or (vm.host_has_can() and vm.vcan_up(args.channel)):
         hc = (int(args.host_client[0]), args.host_client[1], Path(args.host_client[2])) if args.host_client else None
-        result = measure(args.scenario, args.duration, args.repeats, args.channel, hc)
+        result = measure(args.scenario, args.duration, args.repeats, args.channel, hc, kinds)
     else:
         print(f"bench_recording: this kernel has no usable vcan0: running in the guest, live client in the "
               f"{args.client}", file=sys.stderr)  # fmt: skip
         out = Path(tempfile.mkdtemp(prefix="bench-rec-"))
         argv = [sys.executable, __file__, "--scenario", args.scenario, "--duration", str(args.duration),
-                "--repeats", str(args.repeats), "--channel", args.channel,
+                "--repeats", str(args.repeats), "--channel", args.channel, "--kinds", args.kinds,
                 "--result-file", str(out / "r.json")]  # fmt: skip
         forwards = []
         sub = None
@@ -318,7 +336,9 @@ def main() -> int:
         result["host_loadavg_before"] = host_load_before
         result["host_loadavg_after"] = _load()
         if sub is not None:  # what the host's client received in each live run
-            for kind in ("live", "live-layout"):  # live-idle has no client
+            for kind in result["runs"]:
+                if KINDS[kind] in (None, "idle"):
+                    continue  # no client
                 for i, run in enumerate(result["runs"][kind]):
                     f = out / f"sub-{kind}-{i}.json"
                     run.update(json.loads(f.read_text()) if f.exists() else {"messages": 0})

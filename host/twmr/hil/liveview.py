@@ -70,7 +70,11 @@ class LiveView(Sink):
     host : address to bind (default localhost only).
     name : the server name Foxglove shows.
     queue_size : records held for the publisher before new ones are dropped.
-    period_s : how often the publisher drains the queue.
+    period_s : how often the publisher drains the queue. 4 times a second by default: in the one-vCPU
+        guest each wake-up with a client connected costs the loop (the SDK's threads and the emulated network
+        run on its vCPU), and draining at 4 Hz rather than 20 Hz halved the view's cost there
+        (bench/bench_recording.py, ``live-layout-4hz``; docs/benchmarks.md). A viewer still gets every
+        published sample, up to 0.25 s late.
     max_rate_hz : the most steps, and frames per CAN ID, published per simulated second; the rest are
         dropped before they are decoded (a viewer needs no more, and decoding every record in the
         publisher thread would take the loop's CPU: measured in bench/bench_recording.py). Events,
@@ -84,7 +88,7 @@ class LiveView(Sink):
         *,
         name: str = "twmr",
         queue_size: int = 8192,
-        period_s: float = 0.05,
+        period_s: float = 0.25,
         max_rate_hz: float = 20.0,
         announce: bool = True,
     ) -> None:
