@@ -64,8 +64,15 @@ def wmax(bits: int) -> int:
 
 def quantise(value: float, frac: int) -> int:
     """round-half-up(value * 2^frac) on the exact binary value of the float (the offline rounding)."""
-    x = Fraction(value) * (Fraction(2) ** frac)
-    return math.floor(x + Fraction(1, 2))
+    # Integers on the float's exact ratio n/d (d a power of two): the same value as
+    # floor(Fraction(value) * 2**frac + 1/2), without Fraction's normalising gcd per operation (a
+    # design quantises ~5000 coefficients: 2.9 s of a HIL run's start in the TCG guest with Fraction).
+    n, d = value.as_integer_ratio()
+    if frac >= 0:
+        n <<= frac
+    else:
+        d <<= -frac
+    return (2 * n + d) // (2 * d)
 
 
 def propose_frac(range_value: float, margin: float, bits: int) -> int:
