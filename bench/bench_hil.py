@@ -6,7 +6,12 @@ Runs natively where this kernel has vcan0, else inside the vcan guest kernel
 (hil/vm/, QEMU TCG), and says which. In the same run it measures the
 baseline the issue quotes: a bare lockstep loop (python-can send of one
 frame, a C process echoing it, a 6-state numpy RK4 step), so the ratio
-"HIL / bare loop" is free of the machine's load of the moment.
+"HIL / bare loop" is free of the machine's load of the moment. And the
+protocol floor: the very frames the clean run sent, sent again to a fresh
+firmware process started as the loop starts it, waiting for its torque reply
+after each sensor set, with no Python model at all (no sensors, oracle or
+plant). It is the fastest any host could run this firmware over this bus
+here; "HIL / floor" is the share of a step that is the firmware and the bus.
 """
 
 from __future__ import annotations
@@ -82,6 +87,38 @@ def bare_loop(channel: str, steps: int) -> float:
     return steps / dt
 
 
+def floor_loop(channel: str, exe: Path, ts_s: float, sent: list[tuple[int, bytes]]) -> float:
+    """Sensor sets per second of ``sent`` (a run's frames, in order) replayed to a fresh firmware, no model."""
+    import socket
+    import struct
+
+    from twmr.hil.loop import firmware_process
+    from twmr.wire import protocol as proto
+
+    can_frame = struct.Struct("=IB3x8s")
+    packed = [(fid, can_frame.pack(fid, len(data), data)) for fid, data in sent]
+    last = proto.SENSOR_IDS[-1]  # the set is complete: the firmware steps and answers
+    fw = firmware_process(exe, channel, "lockstep", ts_s)
+    with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+        s.bind((channel,))
+        s.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER,
+                     struct.pack("=II", proto.TORQUE_COMMAND_ID, 0x7FF | 0xC0000000))  # fmt: skip
+        s.settimeout(1.0)
+        fw.start()
+        try:
+            sets = 0
+            t0 = time.perf_counter()
+            for fid, raw in packed:
+                s.send(raw)
+                if fid == last:
+                    s.recv(16)
+                    sets += 1
+            dt = time.perf_counter() - t0
+        finally:
+            fw.stop()
+    return sets / dt
+
+
 #: The faulted run of the benchmark: frames the firmware must reject, none it needs lost (the run stays in RUN).
 BENCH_FAULTS = "dup=0.01,corrupt=0.005"
 
@@ -91,11 +128,21 @@ def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: 
     from twmr.hil.loop import firmware_for, run_hil, scenario_design
     from twmr.sim.scenarios import scenario as get
 
-    firmware_for(scenario_design(load_design(), get(scenario)))
+    exe = firmware_for(scenario_design(load_design(), get(scenario)))
+    logs = []
+
+    def keep_log(loop: object, k: int, _t: float) -> None:
+        if k == 0:
+            logs.append(loop.bus.log)  # type: ignore[attr-defined]
+
     res = run_hil(scenario, channel=channel, duration_s=duration_s, fast=fast, faults=faults, seed=1,
-                  on_fault="continue")  # fmt: skip
+                  on_fault="continue", on_step=keep_log)  # fmt: skip
     d = res.to_dict()
     base = bare_loop(channel, 1000)
+    floor = None
+    if faults is None:
+        sent = [(fid, data) for _t, fid, data, is_rx in logs[0].records if not is_rx]
+        floor = floor_loop(channel, exe, res.ts_s, sent)
     return {
         "where": "guest kernel (QEMU TCG)" if vm.in_guest() else "native",
         "load": os.getloadavg()[0],
@@ -109,7 +156,13 @@ def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: 
         "per_step_us": d["per_step_us"],
         "bare_loop_steps_per_s": base,
         "ratio_to_bare_loop": d["steps_per_s"] / base,  # type: ignore[operator]
+        "floor_steps_per_s": floor,
+        "ratio_to_floor": d["steps_per_s"] / floor if floor else None,  # type: ignore[operator]
     }
+
+
+def _num(v: object, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
 
 
 def main() -> int:
@@ -140,20 +193,22 @@ def main() -> int:
         return 0
     if args.markdown:
         print("| where | load | transport | faults | scenario | steps | steps/s | x real time | bare loop steps/s | "
-              "HIL / bare | sensors us | oracle us | bus us | plant us | mismatches |")  # fmt: skip
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "HIL / bare | floor steps/s | HIL / floor | sensors us | oracle us | bus us | plant us | "
+              "mismatches |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for m in results:
             s = m["per_step_us"]
             print(f"| {m['where']} | {m['load']:.1f} | {m['transport']} | {m['faults']} | {m['scenario']} | "
                   f"{m['steps']} | {m['steps_per_s']:.0f} | {m['realtime_factor']:.2f} | "
                   f"{m['bare_loop_steps_per_s']:.0f} | {m['ratio_to_bare_loop']:.2f} | "
+                  f"{_num(m['floor_steps_per_s'], '.0f')} | {_num(m['ratio_to_floor'], '.2f')} | "
                   f"{s['sensors']:.0f} | {s['oracle']:.0f} | {s['bus']:.0f} | {s['plant']:.0f} | "
                   f"{m['mismatches']} |")  # fmt: skip
         clean, faulted = results[0]["steps_per_s"], results[1]["steps_per_s"]
         print(f"\nfaulted / clean (raw socketcan, same run): {faulted / clean:.2f}")  # type: ignore[operator]
     else:
         print(json.dumps(results, indent=2))
-    os.sys.stdout.flush()
+    sys.stdout.flush()
     return 0
 
 

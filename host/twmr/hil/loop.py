@@ -211,12 +211,22 @@ def firmware_for(df: DesignFile) -> Path:
     else:
         out = REPO_ROOT / "build" / f"fw-{df.sha256()[:16]}"
         exe, make_args = out / "twmr-fw-linux", [f"BUILD={out}", f"CFG={cfg}", str(out / "twmr-fw-linux")]
-    if not exe.exists() or any(exe.stat().st_mtime < f.stat().st_mtime for f in cfg.glob("*_config.*")):
-        cmd = ["make", "-s", "-C", str(REPO_ROOT / "firmware"), *make_args]
-        r = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        if r.returncode != 0:
-            raise HilError(f"building the firmware for design {df.sha256()[:12]} failed: {r.stderr.strip()[-400:]}")
+    # make decides (its dependency files cover every core source and header): a check of the design's
+    # config files alone ran a firmware older than the sources it was built from against today's oracle.
+    cmd = ["make", "-s", "-C", str(REPO_ROOT / "firmware"), *make_args]
+    r = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if r.returncode != 0:
+        raise HilError(f"building the firmware for design {df.sha256()[:12]} failed: {r.stderr.strip()[-400:]}")
     return exe
+
+
+def firmware_process(exe: Path, channel: str, mode: Mode, ts_s: float) -> FirmwareProcess:
+    """The Linux firmware as the loop starts it: lockstep on the simulator's clock (SimClock frames, with the
+    clock-lost backstop), realtime on its own timer at Ts."""
+    if mode == "lockstep":
+        return FirmwareProcess(exe, channel, tick_us=0, clock="can",
+                               extra_args=("--clock-timeout-ms", str(CLOCK_TIMEOUT_MS)))  # fmt: skip
+    return FirmwareProcess(exe, channel, tick_us=round(ts_s * 1e6))
 
 
 def refs_raw(scen: Scenario, t: float) -> tuple[int, int]:
@@ -1064,14 +1074,7 @@ def run_hil(
         if spec is not None:
             raise UsageError("--sample and --faults cannot be combined")
         pl, scen, imu_bias = load_sample(sample, pl, scen)
-    fw: Firmware | None
-    if isinstance(firmware, Path):
-        sim_clock = mode == "lockstep"
-        fw = FirmwareProcess(firmware, channel, tick_us=0 if sim_clock else round(df.ts_s * 1e6),
-                             clock="can" if sim_clock else None,
-                             extra_args=("--clock-timeout-ms", str(CLOCK_TIMEOUT_MS)) if sim_clock else ())  # fmt: skip
-    else:
-        fw = firmware
+    fw = firmware_process(firmware, channel, mode, df.ts_s) if isinstance(firmware, Path) else firmware
     policy = Policy(on_fault=on_fault or ("stop" if spec is not None else "continue"),
                     record_errors=spec is not None, stop_on_mismatch=spec is not None,
                     restarts=spec.restarts if spec is not None else [])  # fmt: skip
