@@ -97,8 +97,11 @@ compare:
 # Exit status 125 means the guest itself failed (boot, emulator glitch), not the tests: one retry.
 GUEST_PYTEST = bash hil/vm/run-in-guest.sh --rwdir $(GUEST_OUT) --timeout 1500 -- \
 	  env TWMR_REQUIRE_MARKERS=vcan $(VENV)/bin/pytest -m vcan -q -p no:cacheprovider $(wildcard tests/test_*vcan*.py)
+# Firmware of the vcan suite's own designs, built here: gcc under TCG takes minutes.
+GUEST_DESIGNS := $(wildcard tests/designs/*.toml)
 test-guest:
 	rm -rf $(GUEST_OUT) && mkdir -p $(GUEST_OUT)
+	$(PY) -c 'import sys; from twmr.control.designfile import load_design; from twmr.hil.loop import firmware_for; [firmware_for(load_design(p)) for p in sys.argv[1:]]' $(GUEST_DESIGNS)
 	$(GUEST_PYTEST) || { rc=$$?; if [ $$rc -eq 125 ]; then echo "guest failed to run (125): retrying once"; $(GUEST_PYTEST); else exit $$rc; fi; }
 
 ## mutate: the full mutation run of the core (mutmut over the Python core modules, universalmutator over

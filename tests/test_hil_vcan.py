@@ -24,6 +24,7 @@ from twmr.sim.scenarios import THESIS_SCENARIOS, scenario
 
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("vcan_firmware")]
 CHANNEL = VCAN_CHANNEL
+TS20_DESIGN = Path(__file__).parent / "designs" / "ts20.toml"
 
 
 @pytest.mark.parametrize("name", THESIS_SCENARIOS)
@@ -62,8 +63,9 @@ def test_both_transports_give_the_same_run(fast: bool, tmp_path: Path) -> None:
 
 
 def test_realtime_mode_reports_latency_and_matches_twin() -> None:
-    res = run_hil("case1-rates", channel=CHANNEL, mode="realtime", duration_s=2.0)
-    assert res.steps == 401
+    # At Ts = 20 ms (tests/designs/ts20.toml says why; its firmware is built on the host by make test-guest).
+    res = run_hil("case1-rates", channel=CHANNEL, mode="realtime", duration_s=2.0, design_path=TS20_DESIGN)
+    assert res.ts_s == 0.02 and res.steps == 101
     assert res.mismatches == 0
     lat = res.latency_summary()
     assert lat["median_ms"] is not None and lat["median_ms"] > 0
