@@ -28,24 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from twmr.control import estimator as est
 from twmr.control.designfile import REPO_ROOT, DesignFile, load_design
 from twmr.fixedpoint import f32q as f32q
 from twmr.report import imuloop as imuloop
+from twmr.target import pil as pil
 
 PORT = REPO_ROOT / "firmware" / "ports" / "qemu-mps2"
-SRCS = (PORT / "est_pil_main.c", PORT / "semihost.c", REPO_ROOT / "firmware/core/estimator.c",
-        REPO_ROOT / "firmware/generated/estimator_config.c")  # fmt: skip
-
-
-def arm_flags() -> tuple[list[str], list[str], list[str]]:
-    mk = (
-        "include firmware/ports/stm32f4/arm-flags.mk\n"
-        "p:\n\t@echo $(ARM_CFLAGS)\n\t@echo $(ARM_LDFLAGS)\n\t@echo $(ARM_LIBS)\n"
-    )
-    out = subprocess.run(["make", "-s", "-f", "-", "p"], input=mk, text=True, capture_output=True, check=True,
-                         cwd=REPO_ROOT).stdout.splitlines()  # fmt: skip
-    return out[0].split(), out[1].split(), out[2].split()
 
 
 def main() -> int:
@@ -56,60 +44,20 @@ def main() -> int:
         if shutil.which(tool) is None:
             print(f"bench_estimator_pil: {tool} not found (hil/arm/install.sh)", file=sys.stderr)
             return 1
-    cflags, ldflags, libs = arm_flags()
     df = load_design("design/odrive.toml")
     trace: list = []
     imuloop.run_with_imu(df, "case3-matched", args.seed, trace=trace)
-    cfg = est.estimator_config(df)
-    st, out = est.EstState(), est.EstOutput()
-    want, recs = [], []
-    for imu, sl, sr, _words in trace:
-        recs.append([*imu, sl, sr])
-        est.step(cfg, st, imu, sl, sr, out)
-        rp = st.rate_prev & 0xFFFFFFFFFFFFFFFF
-        want.append([*out.words(), st.theta, st.bias, st.bias_z, st.sum_prev, rp & 0xFFFFFFFF, rp >> 32, st.primed,
-                     st.saturation_count, st.saturation_flags])  # fmt: skip
-    with tempfile.TemporaryDirectory() as tmp:
-        t = Path(tmp)
-        elf = t / "est-pil.elf"
-        inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(REPO_ROOT / "firmware/generated"), "-I", str(PORT)]
-        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, *ldflags, "-T", str(PORT / "mps2_an386.ld"),
-                        *map(str, SRCS), *libs, "-o", str(elf)], check=True)  # fmt: skip
-        obj = t / "estimator.o"
-        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, "-c", str(SRCS[2]), "-o", str(obj)], check=True)
-        nm = subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], capture_output=True, text=True,
-                            check=True).stdout  # fmt: skip
-        size = {ln.split()[3]: int(ln.split()[1], 16) for ln in nm.splitlines() if len(ln.split()) == 4}
-        (t / "in.bin").write_bytes((np.array(recs, dtype=np.int64) & 0xFFFFFFFF).astype(np.uint32).tobytes())
-        res = subprocess.run(
-            ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none", "-serial", "none",
-             "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel", str(elf),
-             "-append", f"{t / 'in.bin'} {t / 'out.bin'}"],
-            capture_output=True, text=True, timeout=600, check=False,
-        )  # fmt: skip
-        if res.returncode != 0:
-            print(res.stdout, res.stderr, file=sys.stderr)
-            return 1
-        got = np.frombuffer((t / "out.bin").read_bytes(), dtype=np.int32).reshape(-1, 12).astype(np.int64)
-    wantarr = np.array(want, dtype=np.int64)
-    wantarr = np.where(wantarr >= 1 << 31, wantarr - (1 << 32), wantarr)
-    mismatches = int(np.count_nonzero(np.any(got != wantarr, axis=1)))
-    kv = dict(re.findall(r"(\w+)=(\d+)", res.stdout + res.stderr))
-    per_tick = int(kv["calib_instr"]) / int(kv["calib_ticks"])
-    n = int(kv["records"])
-    instr = (int(kv["ticks_step"]) - int(kv["ticks_base"])) * per_tick / n
+    r = pil.estimator_pil(df, [[*imu, sl, sr] for imu, sl, sr, _words in trace])
+    opt = " ".join(f for f in pil.arm_build()[0] if f.startswith("-O"))
     print(f"load average {os.getloadavg()[0]:.2f} (instruction counts are load-independent)")
-    print(
-        f"records {n}, C (Cortex-M4, {' '.join(f for f in cflags if f.startswith('-O'))}) vs twin: "
-        f"{mismatches} mismatches"
-    )
-    print(f"est_step: {instr:.1f} instructions per step (mean, {per_tick:.2f} instructions per SysTick tick)")
-    print(f"est_step code size: {size.get('est_step', 0)} bytes")
-    f32q_mismatches = f32q_pil(cflags, ldflags, libs, df)
-    return 0 if mismatches == 0 and f32q_mismatches == 0 else 1
+    print(f"records {r['records']}, C (Cortex-M4, {opt}) vs twin: {r['mismatches']} mismatches")
+    print(f"est_step: {r['instructions_per_step']:.1f} instructions per step (mean, calibrated per run)")
+    print(f"est_step code size: {r['code_bytes']} bytes")
+    f32q_mismatches = f32q_pil(df)
+    return 0 if r["mismatches"] == 0 and f32q_mismatches == 0 else 1
 
 
-def f32q_pil(cflags: list[str], ldflags: list[str], libs: list[str], df: DesignFile) -> int:
+def f32q_pil(df: DesignFile) -> int:
     """Run the f32q conversions on the target against ``twmr.fixedpoint.f32q``; returns the number of mismatches."""
     rng = np.random.default_rng(1)
     sc = f32q.bus_scales(df.bus)
@@ -131,35 +79,29 @@ def f32q_pil(cflags: list[str], ldflags: list[str], libs: list[str], df: DesignF
     with tempfile.TemporaryDirectory() as tmp:
         t = Path(tmp)
         elf = t / "f32q-pil.elf"
-        srcs = (PORT / "f32q_pil_main.c", PORT / "semihost.c")
+        cflags, ldflags, libs, runtime = pil.arm_build()
+        srcs = (PORT / "f32q_pil_main.c", *runtime)
         inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(PORT)]
         subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, *ldflags, "-T", str(PORT / "mps2_an386.ld"),
                         *map(str, srcs), *libs, "-o", str(elf)], check=True)  # fmt: skip
         (t / "in.bin").write_bytes(np.array(recs, dtype=np.uint64).astype(np.uint32).tobytes())
-        res = run_qemu(elf, t)
+        res = subprocess.run(pil.qemu_command(elf, f"{t / 'in.bin'} {t / 'out.bin'}"), capture_output=True,
+                             text=True, timeout=600, check=False)  # fmt: skip
+        if res.returncode != 0:
+            print(res.stdout, res.stderr, file=sys.stderr)
+            return 1
         out = np.frombuffer((t / "out.bin").read_bytes(), dtype=np.uint32)
     got, counts = out[:-4].reshape(-1, 2), out[-4:]
     bad = int(np.count_nonzero(np.any(got != np.array(want, dtype=np.uint64).astype(np.uint32), axis=1)))
     bad += int(list(counts) != rejects)
     kv = dict(re.findall(r"(\w+)=(\d+)", res.stdout + res.stderr))
-    per = (int(kv["ticks_step"]) - int(kv["ticks_base"])) * 40.0 / int(kv["records"])
+    per_tick = int(kv["calib_instr"]) / int(kv["calib_ticks"])
+    per = (int(kv["ticks_step"]) - int(kv["ticks_base"])) * per_tick / int(kv["records"])
     print(f"f32q: {len(recs)} conversions ({len(bits)} decodes, rejects nan/inf/denormal/range {rejects}), "
           f"C (Cortex-M4) vs twmr.fixedpoint.f32q: {bad} mismatches; ~{per:.0f} instructions per conversion "
           f"(mean, both kinds, "
           "including the harness' dispatch)")  # fmt: skip
     return bad
-
-
-def run_qemu(elf: Path, t: Path) -> subprocess.CompletedProcess[str]:
-    res = subprocess.run(
-        ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none", "-serial", "none",
-         "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel", str(elf),
-         "-append", f"{t / 'in.bin'} {t / 'out.bin'}"],
-        capture_output=True, text=True, timeout=600, check=False,
-    )  # fmt: skip
-    if res.returncode != 0:
-        raise RuntimeError(f"qemu failed: {res.stdout} {res.stderr}")
-    return res
 
 
 if __name__ == "__main__":

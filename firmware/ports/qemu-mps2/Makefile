@@ -21,7 +21,8 @@ QEMU  ?= qemu-system-arm
 include $(REPO)/firmware/ports/stm32f4/arm-flags.mk
 
 CORE_SRCS := $(addprefix $(CORE_DIR)/,$(notdir $(TWMR_CONTROLLER_SRCS))) $(wildcard $(GEN_DIR)/$(TWMR_CFG_SRC))
-PORT_SRCS := $(PORT_DIR)/pil_main.c $(PORT_DIR)/semihost.c
+include $(PORT_DIR)/runtime.mk
+PORT_SRCS := $(PORT_DIR)/pil_main.c $(addprefix $(PORT_DIR)/,$(PIL_RUNTIME_SRCS))
 INCLUDES  := -I$(CORE_DIR) -I$(GEN_DIR) -I$(PORT_DIR)
 
 ELF  := $(BUILD)/twmr-pil.elf

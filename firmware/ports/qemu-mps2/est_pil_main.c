@@ -11,12 +11,9 @@
 #include <string.h>
 
 #include "estimator.h"
+#include "pil_runtime.h"
 #include "semihost.h"
 
-#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
-#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
-#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
-#define SYST_MASK 0x00FFFFFFu
 
 #define IN_WORDS 8u
 #define OUT_WORDS 12u
@@ -27,11 +24,7 @@ static int32_t out_buf[BATCH][OUT_WORDS];
 static est_state state;
 static est_state null_state;
 
-extern uint32_t _estack;
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss;
-void pil_reset(void);
-void pil_fault(void);
-int main(void);
+const char pil_name[] = "TWMR-EST-PIL";
 
 typedef void (*step_fn)(const est_config *, est_state *, const est_imu *, int16_t, int16_t, est_output *);
 
@@ -43,8 +36,6 @@ __attribute__((noinline)) static void null_step(const est_config *cfg_p, est_sta
 
 static int16_t i16(int32_t v) { return (int16_t)v; }
 
-static inline uint32_t systick_now(void) { return SYST_CVR; }
-static inline uint32_t systick_elapsed(uint32_t t0, uint32_t t1) { return (t0 - t1) & SYST_MASK; }
 
 __attribute__((noinline)) static uint32_t time_batch(step_fn step, est_state *st_p, uint32_t n, int keep) {
     const uint32_t t0 = systick_now();
@@ -69,77 +60,21 @@ __attribute__((noinline)) static uint32_t time_batch(step_fn step, est_state *st
     return systick_elapsed(t0, systick_now());
 }
 
-static void put_u64(const char *name, uint64_t v) {
-    char buf[48];
-    char digits[21];
-    size_t n = strlen(name);
-    size_t d = 0;
-    memcpy(buf, name, n);
-    buf[n++] = '=';
-    do {
-        digits[d++] = (char)('0' + (char)(v % 10u));
-        v /= 10u;
-    } while (v != 0u);
-    while (d != 0u) {
-        buf[n++] = digits[--d];
-    }
-    buf[n++] = ' ';
-    buf[n] = '\0';
-    sh_puts(buf);
-}
-
-static _Noreturn void fail(const char *msg) {
-    sh_puts("TWMR-EST-PIL error: ");
-    sh_puts(msg);
-    sh_puts("\n");
-    sh_exit(2u);
-}
-
-static uint32_t calibrate(uint32_t loops) {
-    uint32_t k = loops;
-    const uint32_t t0 = systick_now();
-    __asm__ volatile("1: subs %0, %0, #1\n\tbne 1b" : "+l"(k) : : "cc");
-    return systick_elapsed(t0, systick_now());
-}
-
 int main(void) {
-    static char cmdline[1024];
     char *words[8];
-    size_t nw = 0;
-    char *p = cmdline;
-    if (sh_get_cmdline(cmdline, sizeof cmdline - 1u) != 0) {
-        fail("SYS_GET_CMDLINE failed");
-    }
-    while (*p != '\0' && nw < 8u) {
-        while (*p == ' ') {
-            *p++ = '\0';
-        }
-        if (*p == '\0') {
-            break;
-        }
-        words[nw++] = p;
-        while (*p != '\0' && *p != ' ' && *p != '\n') {
-            ++p;
-        }
-        if (*p == '\n') {
-            *p++ = '\0';
-        }
-    }
+    const size_t nw = pil_args(words, 8u);
     if (nw < 2u) {
-        fail("usage: -append \"IN OUT\"");
+        pil_fail("usage: -append \"IN OUT\"");
     }
-    SYST_RVR = SYST_MASK;
-    SYST_CVR = 0u;
-    SYST_CSR = 5u;
-    const uint32_t calib_ticks = calibrate(100001u) - calibrate(1u);
+    const uint32_t calib_ticks = pil_clock_start();
     const int32_t fin = sh_open(words[nw - 2u], SH_OPEN_RB);
     const int32_t fout = sh_open(words[nw - 1u], SH_OPEN_WB);
     if (fin < 0 || fout < 0) {
-        fail("cannot open the files");
+        pil_fail("cannot open the files");
     }
     const int32_t len = sh_flen(fin);
     if (len < 0 || (uint32_t)len % (IN_WORDS * 4u) != 0u) {
-        fail("input: not a whole number of 8-word records");
+        pil_fail("input: not a whole number of 8-word records");
     }
     const uint32_t count = (uint32_t)len / (IN_WORDS * 4u);
     uint64_t ticks_step = 0u, ticks_base = 0u;
@@ -149,45 +84,23 @@ int main(void) {
     while (done < count) {
         const uint32_t want = count - done < BATCH ? count - done : BATCH;
         if (sh_read(fin, in_buf, want * IN_WORDS * 4u) != (int32_t)(want * IN_WORDS * 4u)) {
-            fail("input: short read");
+            pil_fail("input: short read");
         }
         ticks_step += time_batch(est_step, &state, want, 1);
         ticks_base += time_batch(null_step, &null_state, want, 0);
         if (sh_write(fout, out_buf, want * OUT_WORDS * 4u) != 0) {
-            fail("output: write failed");
+            pil_fail("output: write failed");
         }
         done += want;
     }
     (void)sh_close(fin);
     (void)sh_close(fout);
     sh_puts("TWMR-EST-PIL ");
-    put_u64("records", done);
-    put_u64("ticks_step", ticks_step);
-    put_u64("ticks_base", ticks_base);
-    put_u64("calib_instr", 200000u);
-    put_u64("calib_ticks", calib_ticks);
+    pil_put_u64("records", done);
+    pil_put_u64("ticks_step", ticks_step);
+    pil_put_u64("ticks_base", ticks_base);
+    pil_put_u64("calib_instr", PIL_CALIB_INSTR);
+    pil_put_u64("calib_ticks", calib_ticks);
     sh_puts("\n");
     sh_exit(0u);
-}
-
-void pil_fault(void) { fail("hard fault"); }
-
-typedef void (*vector_fn)(void);
-__attribute__((section(".vectors"), used)) const struct {
-    uint32_t *stack_top;
-    vector_fn vectors[15];
-} est_pil_vectors = {&_estack, {pil_reset, pil_fault, pil_fault, pil_fault, pil_fault, pil_fault, 0, 0, 0, 0,
-                                pil_fault, pil_fault, 0, pil_fault, pil_fault}};
-
-void pil_reset(void) {
-    volatile uint32_t *src = &_sidata;
-    volatile uint32_t *dst = &_sdata;
-    while (dst < &_edata) {
-        *dst++ = *src++;
-    }
-    for (dst = &_sbss; dst < &_ebss;) {
-        *dst++ = 0u;
-    }
-    (void)main();
-    sh_exit(3u);
 }

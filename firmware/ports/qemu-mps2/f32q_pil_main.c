@@ -8,26 +8,17 @@
 #include <string.h>
 
 #include "f32q.h"
+#include "pil_runtime.h"
 #include "semihost.h"
 
-#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
-#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
-#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
-#define SYST_MASK 0x00FFFFFFu
 #define BATCH 512u
 
 static uint32_t in_buf[BATCH][5];
 static uint32_t out_buf[BATCH][2];
 static f32q_rejects rej;
 
-extern uint32_t _estack;
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss;
-void pil_reset(void);
-void pil_fault(void);
-int main(void);
+const char pil_name[] = "TWMR-F32Q-PIL";
 
-static inline uint32_t systick_now(void) { return SYST_CVR; }
-static inline uint32_t systick_elapsed(uint32_t t0, uint32_t t1) { return (t0 - t1) & SYST_MASK; }
 
 __attribute__((noinline)) static void convert(const uint32_t *r, uint32_t *a) {
     f32q_scale sc;
@@ -64,69 +55,21 @@ __attribute__((noinline)) static uint32_t time_batch(void (*fn)(const uint32_t *
     return systick_elapsed(t0, systick_now());
 }
 
-static void put_u64(const char *name, uint64_t v) {
-    char buf[48];
-    char digits[21];
-    size_t n = strlen(name);
-    size_t d = 0;
-    memcpy(buf, name, n);
-    buf[n++] = '=';
-    do {
-        digits[d++] = (char)('0' + (char)(v % 10u));
-        v /= 10u;
-    } while (v != 0u);
-    while (d != 0u) {
-        buf[n++] = digits[--d];
-    }
-    buf[n++] = ' ';
-    buf[n] = '\0';
-    sh_puts(buf);
-}
-
-static _Noreturn void fail(const char *msg) {
-    sh_puts("TWMR-F32Q-PIL error: ");
-    sh_puts(msg);
-    sh_puts("\n");
-    sh_exit(2u);
-}
-
 int main(void) {
-    static char cmdline[1024];
     char *words[8];
-    size_t nw = 0;
-    char *p = cmdline;
-    if (sh_get_cmdline(cmdline, sizeof cmdline - 1u) != 0) {
-        fail("SYS_GET_CMDLINE failed");
-    }
-    while (*p != '\0' && nw < 8u) {
-        while (*p == ' ') {
-            *p++ = '\0';
-        }
-        if (*p == '\0') {
-            break;
-        }
-        words[nw++] = p;
-        while (*p != '\0' && *p != ' ' && *p != '\n') {
-            ++p;
-        }
-        if (*p == '\n') {
-            *p++ = '\0';
-        }
-    }
+    const size_t nw = pil_args(words, 8u);
     if (nw < 2u) {
-        fail("usage: -append \"IN OUT\"");
+        pil_fail("usage: -append \"IN OUT\"");
     }
-    SYST_RVR = SYST_MASK;
-    SYST_CVR = 0u;
-    SYST_CSR = 5u;
+    const uint32_t calib_ticks = pil_clock_start();
     const int32_t fin = sh_open(words[nw - 2u], SH_OPEN_RB);
     const int32_t fout = sh_open(words[nw - 1u], SH_OPEN_WB);
     if (fin < 0 || fout < 0) {
-        fail("cannot open the files");
+        pil_fail("cannot open the files");
     }
     const int32_t len = sh_flen(fin);
     if (len < 0 || (uint32_t)len % 20u != 0u) {
-        fail("input: not a whole number of 5-word records");
+        pil_fail("input: not a whole number of 5-word records");
     }
     const uint32_t count = (uint32_t)len / 20u;
     uint64_t ticks = 0u, base = 0u;
@@ -134,49 +77,29 @@ int main(void) {
     while (done < count) {
         const uint32_t want = count - done < BATCH ? count - done : BATCH;
         if (sh_read(fin, in_buf, want * 20u) != (int32_t)(want * 20u)) {
-            fail("input: short read");
+            pil_fail("input: short read");
         }
         base += time_batch(copy, want);
         ticks += time_batch(convert, want);
         if (sh_write(fout, out_buf, want * 8u) != 0) {
-            fail("output: write failed");
+            pil_fail("output: write failed");
         }
         done += want;
     }
     {
         const uint32_t counts[4] = {rej.nan, rej.inf, rej.denormal, rej.range};
         if (sh_write(fout, counts, sizeof counts) != 0) {
-            fail("output: write failed");
+            pil_fail("output: write failed");
         }
     }
     (void)sh_close(fin);
     (void)sh_close(fout);
     sh_puts("TWMR-F32Q-PIL ");
-    put_u64("records", done);
-    put_u64("ticks_step", ticks);
-    put_u64("ticks_base", base);
+    pil_put_u64("records", done);
+    pil_put_u64("ticks_step", ticks);
+    pil_put_u64("ticks_base", base);
+    pil_put_u64("calib_instr", PIL_CALIB_INSTR);
+    pil_put_u64("calib_ticks", calib_ticks);
     sh_puts("\n");
     sh_exit(0u);
-}
-
-void pil_fault(void) { fail("hard fault"); }
-
-typedef void (*vector_fn)(void);
-__attribute__((section(".vectors"), used)) const struct {
-    uint32_t *stack_top;
-    vector_fn vectors[15];
-} f32q_pil_vectors = {&_estack, {pil_reset, pil_fault, pil_fault, pil_fault, pil_fault, pil_fault, 0, 0, 0, 0,
-                                 pil_fault, pil_fault, 0, pil_fault, pil_fault}};
-
-void pil_reset(void) {
-    volatile uint32_t *src = &_sidata;
-    volatile uint32_t *dst = &_sdata;
-    while (dst < &_edata) {
-        *dst++ = *src++;
-    }
-    for (dst = &_sbss; dst < &_ebss;) {
-        *dst++ = 0u;
-    }
-    (void)main();
-    sh_exit(3u);
 }

@@ -31,13 +31,9 @@
 #include <string.h>
 
 #include "oismc.h"
+#include "pil_runtime.h"
 #include "semihost.h"
 
-/* SysTick, Armv7-M Architecture Reference Manual §B3.3 (PM0214 §4.5 describes the same block on STM32). */
-#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
-#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
-#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
-#define SYST_MASK 0x00FFFFFFu
 
 #define IN_WORDS 15u
 #define OUT_WORDS 29u
@@ -49,11 +45,7 @@ static int32_t out_buf[BATCH][OUT_WORDS];
 static int32_t scratch[OUT_WORDS];
 static uint32_t count_buf[BATCH];
 
-extern uint32_t _estack;
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss;
-void pil_reset(void);
-void pil_fault(void);
-int main(void);
+const char pil_name[] = "TWMR-PIL";
 
 typedef void (*step_fn)(const oismc_config *, oismc_state *, const oismc_input *, oismc_output *);
 
@@ -134,8 +126,6 @@ static void store_result(const oismc_state *st, const oismc_output *out, int32_t
     o[28] = OISMC_WORD_BITS;
 }
 
-static inline uint32_t systick_now(void) { return SYST_CVR; }
-static inline uint32_t systick_elapsed(uint32_t t0, uint32_t t1) { return (t0 - t1) & SYST_MASK; }
 
 /* One record through `step`; the result goes to `o`. */
 static inline void run_record(step_fn step, const int32_t *w, int32_t *o) {
@@ -166,85 +156,23 @@ __attribute__((noinline)) static uint32_t time_repeat(step_fn step, const int32_
     return systick_elapsed(t0, systick_now());
 }
 
-static void put_u64(const char *name, uint64_t v) {
-    char buf[48];
-    size_t n = strlen(name);
-    memcpy(buf, name, n);
-    buf[n++] = '=';
-    char digits[21];
-    size_t d = 0;
-    do {
-        digits[d++] = (char)('0' + (char)(v % 10u));
-        v /= 10u;
-    } while (v != 0u);
-    while (d != 0u) {
-        buf[n++] = digits[--d];
-    }
-    buf[n++] = ' ';
-    buf[n] = '\0';
-    sh_puts(buf);
-}
-
-static _Noreturn void fail(const char *msg) {
-    sh_puts("TWMR-PIL error: ");
-    sh_puts(msg);
-    sh_puts("\n");
-    sh_exit(2u);
-}
-
 static uint32_t parse_u32(const char *s) {
     uint32_t v = 0u;
     if (*s == '\0') {
-        fail("REPEAT must be a number");
+        pil_fail("REPEAT must be a number");
     }
     for (; *s != '\0'; ++s) {
         if (*s < '0' || *s > '9' || v > 100000u) {
-            fail("REPEAT must be a number up to 1000000");
+            pil_fail("REPEAT must be a number up to 1000000");
         }
         v = v * 10u + (uint32_t)(*s - '0');
     }
     return v;
 }
 
-/* QEMU's SYS_GET_CMDLINE gives "KERNEL_PATH " + the -append string, like
- * argv[0] then the arguments. Split in place; returns the word count.
- * Paths with spaces are not supported (twmr.pil uses its own temp folder). */
-static size_t split_words(char *cmd, char **words, size_t max_words) {
-    size_t n = 0;
-    char *p = cmd;
-    for (;;) {
-        while (*p == ' ' || *p == '\n') {
-            *p++ = '\0';
-        }
-        if (*p == '\0') {
-            return n;
-        }
-        if (n == max_words) {
-            fail("too many words on the command line");
-        }
-        words[n++] = p;
-        while (*p != '\0' && *p != ' ' && *p != '\n') {
-            ++p;
-        }
-    }
-}
-
-static uint32_t calibrate(uint32_t loops) {
-    /* 2 instructions per iteration (subs, bne): 2 * loops, plus the fixed
-     * cost around it, which the caller cancels by differencing two lengths. */
-    uint32_t k = loops;
-    const uint32_t t0 = systick_now();
-    __asm__ volatile("1: subs %0, %0, #1\n\tbne 1b" : "+l"(k) : : "cc");
-    return systick_elapsed(t0, systick_now());
-}
-
 int main(void) {
-    static char cmdline[1024];
-    if (sh_get_cmdline(cmdline, sizeof cmdline - 1u) != 0) {
-        fail("SYS_GET_CMDLINE failed (start QEMU with -append \"IN OUT\")");
-    }
     char *words[8];
-    const size_t nw = split_words(cmdline, words, 8u);
+    const size_t nw = pil_args(words, 8u);
     /* words[0] is the kernel path when QEMU prepends it; take the arguments from the end. */
     size_t first;
     if (nw >= 5u) {
@@ -252,39 +180,36 @@ int main(void) {
     } else if (nw >= 2u) {
         first = nw - 2u;
     } else {
-        fail("usage: -append \"IN OUT [COUNTS REPEAT]\"");
+        pil_fail("usage: -append \"IN OUT [COUNTS REPEAT]\"");
     }
     const char *in_path = words[first];
     const char *out_path = words[first + 1u];
     const char *counts_path = nw >= 5u ? words[first + 2u] : 0;
     const uint32_t repeat = nw >= 5u ? parse_u32(words[first + 3u]) : 0u;
     if (counts_path != 0 && repeat == 0u) {
-        fail("REPEAT must be at least 1");
+        pil_fail("REPEAT must be at least 1");
     }
 
-    SYST_RVR = SYST_MASK;
-    SYST_CVR = 0u;
-    SYST_CSR = 5u; /* enable, processor clock, no interrupt */
-    const uint32_t calib_ticks = calibrate(100001u) - calibrate(1u);
+    const uint32_t calib_ticks = pil_clock_start();
 
     const int32_t fin = sh_open(in_path, SH_OPEN_RB);
     if (fin < 0) {
-        fail("cannot open the input file");
+        pil_fail("cannot open the input file");
     }
     const int32_t len = sh_flen(fin);
     if (len < 0 || (uint32_t)len % (IN_WORDS * 4u) != 0u) {
-        fail("input file: length is not a whole number of 15-word records");
+        pil_fail("input file: length is not a whole number of 15-word records");
     }
     const uint32_t count = (uint32_t)len / (IN_WORDS * 4u);
     const int32_t fout = sh_open(out_path, SH_OPEN_WB);
     if (fout < 0) {
-        fail("cannot open the output file");
+        pil_fail("cannot open the output file");
     }
     int32_t fcnt = -1;
     if (counts_path != 0) {
         fcnt = sh_open(counts_path, SH_OPEN_WB);
         if (fcnt < 0) {
-            fail("cannot open the counts file");
+            pil_fail("cannot open the counts file");
         }
     }
 
@@ -294,12 +219,12 @@ int main(void) {
     while (done < count) {
         const uint32_t want = count - done < BATCH ? count - done : BATCH;
         if (sh_read(fin, in_buf, want * IN_WORDS * 4u) != (int32_t)(want * IN_WORDS * 4u)) {
-            fail("input file: short read");
+            pil_fail("input file: short read");
         }
         ticks_step += time_batch(oismc_step, want, out_buf, 1u);
         ticks_base += time_batch(pil_null_step, want, (int32_t(*)[OUT_WORDS])scratch, 0u);
         if (sh_write(fout, out_buf, want * OUT_WORDS * 4u) != 0) {
-            fail("output file: write failed");
+            pil_fail("output file: write failed");
         }
         if (fcnt >= 0) {
             for (uint32_t i = 0; i < want; ++i) {
@@ -308,7 +233,7 @@ int main(void) {
                 count_buf[i] = a - b;
             }
             if (sh_write(fcnt, count_buf, want * 4u) != 0) {
-                fail("counts file: write failed");
+                pil_fail("counts file: write failed");
             }
         }
         done += want;
@@ -320,36 +245,13 @@ int main(void) {
     }
 
     sh_puts("TWMR-PIL ");
-    put_u64("records", done);
-    put_u64("ticks_step", ticks_step);
-    put_u64("ticks_base", ticks_base);
-    put_u64("calib_instr", 200000u);
-    put_u64("calib_ticks", calib_ticks);
-    put_u64("repeat", repeat);
-    put_u64("word_bits", OISMC_WORD_BITS);
+    pil_put_u64("records", done);
+    pil_put_u64("ticks_step", ticks_step);
+    pil_put_u64("ticks_base", ticks_base);
+    pil_put_u64("calib_instr", PIL_CALIB_INSTR);
+    pil_put_u64("calib_ticks", calib_ticks);
+    pil_put_u64("repeat", repeat);
+    pil_put_u64("word_bits", OISMC_WORD_BITS);
     sh_puts("\n");
     sh_exit(0u);
-}
-
-void pil_fault(void) { fail("hard fault (bad pointer or unaligned access in the controller?)"); }
-
-typedef void (*vector_fn)(void);
-/* Armv7-M vector table: initial SP, then exceptions 1-15 (reserved slots 0). */
-__attribute__((section(".vectors"), used)) const struct {
-    uint32_t *stack_top;
-    vector_fn vectors[15];
-} pil_vectors = {&_estack, {pil_reset, pil_fault, pil_fault, pil_fault, pil_fault, pil_fault, 0, 0, 0, 0,
-                            pil_fault, pil_fault, 0, pil_fault, pil_fault}};
-
-void pil_reset(void) {
-    volatile uint32_t *src = &_sidata;
-    volatile uint32_t *dst = &_sdata;
-    while (dst < &_edata) {
-        *dst++ = *src++;
-    }
-    for (dst = &_sbss; dst < &_ebss;) {
-        *dst++ = 0u;
-    }
-    (void)main();
-    sh_exit(3u);
 }

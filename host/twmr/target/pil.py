@@ -104,7 +104,7 @@ class QemuRun:
     seconds: float
 
 
-def _qemu_command(elf: Path, args: str) -> list[str]:
+def qemu_command(elf: Path, args: str) -> list[str]:
     return [
         "qemu-system-arm", "-M", QEMU_MACHINE, "-nographic", "-monitor", "none", "-serial", "none",
         "-semihosting-config", "enable=on,target=native", "-icount", "shift=0",
@@ -126,7 +126,7 @@ def run_qemu(elf: Path, vectors: np.ndarray, *, repeat: int = 0) -> QemuRun:
         timeout = 30.0 + _SECONDS_PER_MRECORD * n * (1 + 2 * repeat) / 1e6
         t0 = time.perf_counter()
         try:
-            res = subprocess.run(_qemu_command(elf, args), capture_output=True, text=True, timeout=timeout, check=False)
+            res = subprocess.run(qemu_command(elf, args), capture_output=True, text=True, timeout=timeout, check=False)
         except subprocess.TimeoutExpired:
             raise PilError(f"QEMU did not finish {n} records in {timeout:.0f} s (hung firmware?)") from None
         seconds = time.perf_counter() - t0
@@ -213,6 +213,17 @@ def estimator_records(df: DesignFile, scenario_name: str = "case3-matched", seed
     return recs
 
 
+def arm_build() -> tuple[list[str], list[str], list[str], list[Path]]:
+    """The STM32 image's compile and link flags and libraries (firmware/ports/stm32f4/arm-flags.mk), and the
+    runtime sources every PIL image links (firmware/ports/qemu-mps2/runtime.mk), as make reads them."""
+    mk = ("include firmware/ports/stm32f4/arm-flags.mk\ninclude firmware/ports/qemu-mps2/runtime.mk\np:\n"
+          "\t@echo $(ARM_CFLAGS)\n\t@echo $(ARM_LDFLAGS)\n\t@echo $(ARM_LIBS)\n"
+          "\t@echo $(PIL_RUNTIME_SRCS)\n")  # fmt: skip
+    out = subprocess.run(["make", "-s", "-f", "-", "p"], input=mk, text=True, capture_output=True, check=True,
+                         cwd=REPO_ROOT).stdout.splitlines()  # fmt: skip
+    return out[0].split(), out[1].split(), out[2].split(), [PORT_DIR / f for f in out[3].split()]
+
+
 def estimator_pil(df: DesignFile, recs: list[list[int]]) -> dict[str, object]:
     """The ODrive profile's estimator on the emulated Cortex-M4 (firmware/ports/qemu-mps2/est_pil_main.c with
     the STM32 image's flags and this design's estimator_config.c) against the twin, bit for bit, and its
@@ -222,13 +233,9 @@ def estimator_pil(df: DesignFile, recs: list[list[int]]) -> dict[str, object]:
 
     check_tools()
     cfg_dir = verify.config_dir(df)
-    mk = ("include firmware/ports/stm32f4/arm-flags.mk\n"
-          "p:\n\t@echo $(ARM_CFLAGS)\n\t@echo $(ARM_LDFLAGS)\n\t@echo $(ARM_LIBS)\n")  # fmt: skip
-    flags = subprocess.run(["make", "-s", "-f", "-", "p"], input=mk, text=True, capture_output=True, check=True,
-                           cwd=REPO_ROOT).stdout.splitlines()  # fmt: skip
-    cflags, ldflags, libs = flags[0].split(), flags[1].split(), flags[2].split()
-    srcs = [PORT_DIR / "est_pil_main.c", PORT_DIR / "semihost.c", REPO_ROOT / "firmware/core/estimator.c",
-            cfg_dir / "estimator_config.c"]  # fmt: skip
+    cflags, ldflags, libs, runtime = arm_build()
+    srcs = [PORT_DIR / "est_pil_main.c", REPO_ROOT / "firmware/core/estimator.c", cfg_dir / "estimator_config.c",
+            *runtime]  # fmt: skip
     inc = ["-I", str(REPO_ROOT / "firmware/core"), "-I", str(cfg_dir), "-I", str(PORT_DIR)]
     cfg = est.estimator_config(df)
     st, out = est.EstState(), est.EstOutput()
@@ -247,12 +254,12 @@ def estimator_pil(df: DesignFile, recs: list[list[int]]) -> dict[str, object]:
         if built.returncode != 0:
             raise PilError(f"building the estimator PIL image failed: {built.stderr.strip()[-400:]}")
         obj = d / "estimator.o"
-        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, "-c", str(srcs[2]), "-o", str(obj)], check=True)
+        subprocess.run(["arm-none-eabi-gcc", *cflags, *inc, "-c", str(srcs[1]), "-o", str(obj)], check=True)
         nm = subprocess.run(["arm-none-eabi-nm", "-S", "--size-sort", str(obj)], capture_output=True, text=True,
                             check=True).stdout  # fmt: skip
         size = {ln.split()[3]: int(ln.split()[1], 16) for ln in nm.splitlines() if len(ln.split()) == 4}
         (d / "in.bin").write_bytes((np.array(recs, dtype=np.int64) & 0xFFFFFFFF).astype("<u4").tobytes())
-        res = subprocess.run(_qemu_command(elf, f"{d / 'in.bin'} {d / 'out.bin'}"), capture_output=True, text=True,
+        res = subprocess.run(qemu_command(elf, f"{d / 'in.bin'} {d / 'out.bin'}"), capture_output=True, text=True,
                              timeout=30.0 + _SECONDS_PER_MRECORD * len(recs) / 1e5, check=False)  # fmt: skip
         if res.returncode != 0:
             raise PilError(f"QEMU exited {res.returncode} on the estimator image: {res.stderr.strip()[-300:]}")
