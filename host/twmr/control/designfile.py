@@ -12,18 +12,17 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from twmr.errors import CodegenError, UsageError
+from twmr.errors import CodegenError
+from twmr.files import REPO_ROOT, read_toml, source_name
 
 if TYPE_CHECKING:
     from twmr.sim.scenarios import Scenario
 
 #: Repository root (host/twmr/designfile.py -> ../../).
-REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_DESIGN_PATH = REPO_ROOT / "design" / "default.toml"
 
 #: The controller's signals with declarable ranges: (name, unit key suffix, default range or None = derived).
@@ -356,19 +355,7 @@ def _check_bus(d: DesignFile, source: str) -> None:
 def load_design(path: Path | str | None = None) -> DesignFile:
     """Read and validate a design TOML (default: design/default.toml)."""
     p = DEFAULT_DESIGN_PATH if path is None else Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise UsageError(f"cannot read design file {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise CodegenError(f"{p}: not valid TOML: {exc}") from None
-    try:
-        src = str(p.resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        src = str(p)
-    return parse_design(data, src)
+    return parse_design(read_toml(p, "design file", invalid=CodegenError), source_name(p))
 
 
 def scenario_design(df: DesignFile, scen: Scenario) -> DesignFile:

@@ -11,13 +11,13 @@ the committed file equals ``layout_json()``).
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
+from twmr.files import REPO_ROOT
 from twmr.hil.recording import TOPIC_EVENTS, TOPIC_MODE, TOPIC_REFERENCE, TOPIC_SLIDING, TOPIC_STATE, TOPIC_TORQUE
 
 Style = Literal["solid", "dashed", "dotted"]
-LAYOUT_PATH = Path(__file__).resolve().parents[3] / "hil" / "foxglove" / "twmr-layout.json"
+LAYOUT_PATH = REPO_ROOT / "hil" / "foxglove" / "twmr-layout.json"
 
 
 def layout_json() -> str:

@@ -67,6 +67,7 @@ import numpy as np
 from twmr import __version__
 from twmr.control.designfile import DesignFile, load_design, scenario_design
 from twmr.errors import HilError, SimulationDiverged, UsageError
+from twmr.files import REPO_ROOT
 from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
 from twmr.hil.firmware import ExitSummary, Firmware, FirmwareProcess
 from twmr.hil.host import Actuator, FaultReport, HostReceiver
@@ -88,7 +89,6 @@ from twmr.wire.transport import Frame, FrameLog, Transport, open_transport
 if TYPE_CHECKING:
     from twmr.hil.recording import Recorder
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_FIRMWARE = REPO_ROOT / "build" / "twmr-fw-linux"
 COUNTER_MOD = e2e.COUNTER_MODULUS
 Mode = Literal["lockstep", "realtime"]

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import re
 from functools import cache
-from pathlib import Path
 
-CORE_DIR = Path(__file__).resolve().parents[3] / "firmware" / "core"
+from twmr.files import REPO_ROOT
+
+CORE_DIR = REPO_ROOT / "firmware" / "core"
 HEADERS = ("mode.h", "fw.h", "proto.h")
 _DEFINE_RE = re.compile(r"^#define\s+(\w+)\s+\(\s*(-?(?:0[xX][0-9A-Fa-f]+|\d+))[uU]?\s*\)", re.MULTILINE)
 _ENUM_RE = re.compile(r"typedef\s+enum\s*\{(?P<body>[^}]*)\}\s*(?P<name>\w+)\s*;", re.DOTALL)

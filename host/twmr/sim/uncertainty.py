@@ -32,15 +32,14 @@ the order: ``--run-index K`` recomputes exactly run K.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from twmr.control.designfile import REPO_ROOT
 from twmr.errors import UsageError
+from twmr.files import REPO_ROOT, read_toml, source_name
 
 DEFAULT_UNCERTAINTY_PATH = REPO_ROOT / "design" / "uncertainty.toml"
 #: (table, key, unit, lower bound of the support (inclusive unless noted), nominal value).
@@ -255,16 +254,4 @@ def parse_uncertainty(data: dict[str, Any], source: str) -> Uncertainty:
 def load_uncertainty(path: Path | str | None = None) -> Uncertainty:
     """Read and validate an uncertainty TOML (default design/uncertainty.toml)."""
     p = DEFAULT_UNCERTAINTY_PATH if path is None else Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise UsageError(f"cannot read uncertainty file {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{p}: not valid TOML: {exc}") from None
-    try:
-        src = str(p.resolve().relative_to(REPO_ROOT))
-    except ValueError:
-        src = str(p)
-    return parse_uncertainty(data, src)
+    return parse_uncertainty(read_toml(p, "uncertainty file"), source_name(p))

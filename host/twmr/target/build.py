@@ -14,10 +14,11 @@ from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from twmr.files import REPO_ROOT
+
 if TYPE_CHECKING:
     from twmr.control.designfile import DesignFile
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 SOURCES_MK = REPO_ROOT / "firmware" / "sources.mk"
 GENERATED_DIR = REPO_ROOT / "firmware" / "generated"
 _VAR_RE = re.compile(r"^(TWMR_\w+)\s*:=\s*(.*?)\s*$", re.MULTILINE)

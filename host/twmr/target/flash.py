@@ -35,10 +35,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from twmr.errors import FlashError, ToolMissing, UsageError
+from twmr.files import REPO_ROOT
 from twmr.target import build as fwbuild
 from twmr.target.elfimage import EM_ARM, ET_EXEC, BuildId, ElfImage, build_id_of, read_elf
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 PORT_DIR = REPO_ROOT / "firmware" / "ports" / "stm32f4"
 DEFAULT_IMAGE = PORT_DIR / "build" / "twmr-stm32f405.elf"
 GENERATED_DIR = REPO_ROOT / "firmware" / "generated"

@@ -43,11 +43,11 @@ from typing import Any
 
 from twmr.control.designfile import BusConfig
 from twmr.errors import HilError
+from twmr.files import REPO_ROOT
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
 from twmr.wire import odrive as odrive
 from twmr.wire import protocol as proto_mod
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
 BUILD_DIR = REPO_ROOT / "build" / "inproc"
 LIBRARY = BUILD_DIR / "libtwmr-fw.so"
 REPLAY_ASAN = BUILD_DIR / "twmr-fw-replay-asan"

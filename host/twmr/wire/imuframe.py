@@ -26,10 +26,11 @@ import cantools
 from cantools.database.can import Database
 
 from twmr.errors import ProtocolError
+from twmr.files import REPO_ROOT
 from twmr.wire import e2e as e2e
 
 #: The contract: firmware/can/imu.dbc in the repository.
-DBC_PATH = Path(__file__).resolve().parents[3] / "firmware" / "can" / "imu.dbc"
+DBC_PATH = REPO_ROOT / "firmware" / "can" / "imu.dbc"
 #: The DBC message name and its frame ID (inside twmr.dbc's reserved 0x10A-0x10F).
 MESSAGE = "Sample"
 IMU_SAMPLE_ID = 0x10A

@@ -30,11 +30,12 @@ from cantools.database.can import Database
 
 from twmr.control.designfile import BusConfig, DesignFile
 from twmr.errors import ProtocolError
+from twmr.files import REPO_ROOT
 from twmr.fixedpoint import f32q as f32q
 from twmr.wire import protocol as protocol
 
 #: The contract: firmware/can/odrive.dbc in the repository.
-DBC_PATH = Path(__file__).resolve().parents[3] / "firmware" / "can" / "odrive.dbc"
+DBC_PATH = REPO_ROOT / "firmware" / "can" / "odrive.dbc"
 
 #: CANSimple command IDs (the low 5 bits of the frame ID).
 HEARTBEAT = 0x01
