@@ -8,18 +8,23 @@ import sys
 import pytest
 
 from twmr.control.designfile import REPO_ROOT, load_design
-from twmr.wire import busload, odrive, protocol
+from twmr.wire import busload, odrive
 
 TWMR = load_design("design/default.toml")
 ODRIVE = load_design("design/odrive.toml")
 
 
 def test_the_twmr_profile_is_the_documented_worst_case() -> None:
+    # 4 host frames, 4 firmware frames, the 100 ms heartbeat's FwStatus + FwRejects (20 ticks at 5 ms)
     frames = sum(s.per_step for s in busload.streams(TWMR))
-    assert frames == pytest.approx(protocol.FRAMES_PER_STEP_WORST)
-    assert (
-        busload.bus_load(TWMR) == pytest.approx(protocol.bus_load(1_000_000, 0.005)) == pytest.approx(0.2187, abs=1e-4)
-    )
+    assert frames == pytest.approx(3 + 1 + 1 + 3 + 2 / 20)
+    assert busload.bus_load(TWMR) == pytest.approx(frames * 135 / 5000) == pytest.approx(0.2187, abs=1e-4)
+
+
+def test_the_heartbeats_share_follows_the_period_in_seconds_not_in_ticks() -> None:
+    # At Ts = 20 ms the 100 ms heartbeat is every 5 ticks: 0.4 of its two frames per period, not 0.1.
+    slow = {s.message: s.per_step for s in busload.streams(TWMR.with_(ts_s=0.02))}
+    assert slow["FwStatus + FwRejects (heartbeat)"] == pytest.approx(2 / 5)
 
 
 def test_the_odrive_profile_counts_cansimple_the_imu_sample_and_the_firmwares_own_frames() -> None:

@@ -38,6 +38,7 @@ from twmr.mirror import twin as twin
 from twmr.sim.sampled import FALL_TILT_RAD
 from twmr.sim.sensors import PITCH_FRAC, PITCH_LSB_RAD
 from twmr.wire import e2e as e2e
+from twmr.wire import periods as periods
 from twmr.wire import protocol as proto_mod
 
 REPO = Path(__file__).resolve().parents[1]
@@ -157,14 +158,27 @@ def test_the_tilt_limit_is_the_simulators_fall_angle_in_pitch_lsbs() -> None:
     assert limit_raw == math.floor(fall_rad / PITCH_LSB_RAD + 0.5) == 12868
 
 
-def test_the_heartbeat_is_100_ms_and_the_bus_budget_counts_it() -> None:
-    ticks = fwconst.HEARTBEAT_TICKS
-    assert ticks == proto_mod.HEARTBEAT_TICKS  # the wire layer's copy (it sits below fwconst)
-    assert ticks == _doc_int(r"every (\d+) ticks \(100 ms\)")
+def test_the_heartbeat_is_100_ms_at_every_ts_and_the_firmware_is_built_with_it() -> None:
+    # The period is fixed in time: its tick count is the design's (bus_config.h, generated from
+    # twmr.wire.periods), 20 at the default 5 ms as docs/protocol.md says.
+    ticks = periods.heartbeat_ticks(TS_S)
+    assert ticks == _doc_int(r"every (\d+) ticks \(100 ms\)") == 20
     assert ticks * TS_S == pytest.approx(0.100, abs=1e-12)
-    # The worst-case bus load: 4 host frames, 4 firmware frames, and the heartbeat's FwStatus + FwRejects.
-    budget = proto_mod.FRAMES_PER_STEP_WORST
-    assert budget == pytest.approx(4 + len(FW_IDS) + 2 / ticks, abs=1e-12)
+    for ts in (0.001, 0.002, 0.004, 0.01, 0.02):
+        assert periods.heartbeat_ticks(ts) * ts == pytest.approx(0.1, abs=ts / 2)
+    header = (REPO / "firmware" / "generated" / "bus_config.h").read_text()
+    assert f"#define FW_HEARTBEAT_TICKS {ticks}u" in header
+    assert f"#define FW_ODRIVE_HEARTBEAT_STALE_TICKS {periods.odrive_heartbeat_stale_ticks(TS_S)}u" in header
+    assert "#define FW_HEARTBEAT_TICKS" not in (REPO / "firmware" / "core" / "fw.h").read_text()  # no second copy
+
+
+def test_an_odrive_axis_is_stale_after_three_lost_heartbeats_at_every_ts() -> None:
+    # At 1 ms the old fixed 60 ticks were 60 ms: every ODrive run (heartbeats every 100 ms) would have
+    # latched NODE_STALE. The age must exceed the count, so a gap of exactly three periods is ridden through.
+    for ts in (0.001, 0.0015, 0.005, 0.02):
+        n = periods.odrive_heartbeat_stale_ticks(ts)
+        assert n * ts >= 0.3 - 1e-12 and (n - 1) * ts < 0.3 - 1e-12
+    assert periods.odrive_heartbeat_stale_ticks(0.005) == 60
 
 
 def test_the_telemetry_word_is_the_dbcs_s_signal() -> None:

@@ -37,7 +37,7 @@ def _run(s_frac: int, rng: np.random.Generator, steps: int = 400, bias: int = 0)
 
     ``bias`` (LSB) is added to the tilt rate: s drifts with its sign, so saturation is met on that side.
     """
-    m = FirmwareModel(FX.config, s_frac=s_frac, clock_can=True)
+    m = FirmwareModel(FX.config, s_frac=s_frac, ts_s=FX.design.ts_s, clock_can=True)
     m.on_frame(proto_mod.HOST_COMMAND_ID, CODEC.encode_command(0, proto_mod.ModeRequest.ENABLE))
     assert m.mode == proto_mod.Mode.RUN
     seen: list[tuple[int, int]] = []

@@ -6,6 +6,7 @@ bus_config.h selects BUS_PROFILE_ODRIVE; the model is chosen by the same design'
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ from twmr.control.designfile import DesignFile, load_design
 from twmr.fixedpoint.formats import fixed_point_design
 from twmr.mirror.fwmodel import REJECT_CLASSES, FirmwareModel
 from twmr.target import inproc, verify
-from twmr.wire import imuframe, odrive
+from twmr.wire import imuframe, odrive, periods
 from twmr.wire import protocol as proto_mod
 from twmr.wire.odrive import AxisError, AxisState
 
@@ -44,11 +45,15 @@ class Pair:
         self.bus = design.bus
         assert self.fw.start() == self.model.on_boot()
         self.counters = {proto_mod.HOST_COMMAND_ID: 0, proto_mod.SIM_CLOCK_ID: 0, imuframe.IMU_SAMPLE_ID: 0}
+        #: The axes' heartbeat, every 100 ms in control periods; 0: none.
+        self.hb_every = round(periods.ODRIVE_HEARTBEAT_PERIOD_S / design.ts_s)
+        self.answers: list[Sent] = []  # every frame the pair answered, in order
 
     def send(self, fid: int, data: bytes) -> list[Sent]:
         got = self.fw.send(fid, data)
         want = self.model.on_frame(fid, data)
         assert got == want, (hex(fid), data.hex())
+        self.answers.extend(got)
         v = self.model.last
         assert self.fw.last_reject == (REJECT_CLASSES[v.reject] if v.rejected and v.reject is not None else None)
         return got
@@ -79,7 +84,7 @@ class Pair:
 
     def step(self, k: int, pos: float = 0.0, vel: float = 0.0, imu: tuple[int, int, int] = (0, 0, 8192)) -> list[Sent]:
         self.clock(k)
-        if k % 20 == 0:
+        if self.hb_every and k % self.hb_every == 0:
             self.heartbeat(0)
             self.heartbeat(1)
         self.encoder(0, odrive.f32_bits(pos), odrive.f32_bits(vel))
@@ -186,3 +191,29 @@ def test_twmr_sensor_frames_are_wrong_id_on_this_profile(library: Path, design: 
     for fid, data in zip(proto_mod.SENSOR_IDS, CODEC.encode_sensors(0, 0, 0, 0, 0, 0, 0, 0), strict=True):
         p.send(fid, data)
         assert p.fw.last_reject == "wrong_id"
+
+
+def test_at_ts_1_ms_the_heartbeat_and_the_staleness_are_counted_in_time_not_in_ticks(tmp_path: Path) -> None:
+    # The tick counts are the design's (bus_config.h from twmr.wire.periods). With the old fixed 60 ticks,
+    # at Ts = 1 ms an axis heartbeating every 100 ms went stale after 60 ms: every run latched NODE_STALE.
+    text = DESIGN.read_text().replace("encoder_rate_hz = 200.0", "encoder_rate_hz = 1000.0")
+    (tmp_path / "odrive-1ms.toml").write_text(text + "\n[sampling]\nts_s = 0.001\n")
+    design = load_design(tmp_path / "odrive-1ms.toml")
+    assert (periods.heartbeat_ticks(0.001), periods.odrive_heartbeat_stale_ticks(0.001)) == (100, 300)
+    p = Pair(inproc.build(cfg_dir=verify.config_dir(design), build_dir=tmp_path / "build"), design)
+    p.step(0)
+    p.command(proto_mod.ModeRequest.ENABLE)
+    rejects_at = []  # FwStatus goes every step in RUN; FwRejects (nothing rejected) only with the heartbeat
+    for k in range(1, 451):
+        p.answers.clear()
+        p.step(k)
+        if proto_mod.FW_REJECTS_ID in _ids(p.answers):
+            rejects_at.append(k)
+    assert p.model.mode == proto_mod.Mode.RUN  # 450 ms of 100 ms heartbeats: never stale
+    assert len(rejects_at) == 4 and {b - a for a, b in itertools.pairwise(rejects_at)} == {100}
+    p.hb_every = 0  # the axes stop heartbeating; the last came at k = 400
+    for k in range(451, 751):
+        p.step(k)
+        if p.model.mode != proto_mod.Mode.RUN:
+            break
+    assert p.model.fault == proto_mod.Fault.NODE_STALE and k == 400 + 300 + 1

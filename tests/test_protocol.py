@@ -11,7 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import e2e_oracle
+from twmr.control.designfile import load_design
 from twmr.errors import ProtocolError
+from twmr.wire import busload as busload
 from twmr.wire import e2e as e2e
 from twmr.wire import protocol as protocol
 from twmr.wire.protocol import (
@@ -73,9 +75,11 @@ def test_dbc_scale_factors_state_the_wire_units(proto: protocol.TwmrProtocol):
 def test_worst_case_frame_and_bus_load_match_the_documented_numbers():
     assert protocol.worst_case_frame_bits(8) == 135  # 111 bits + 24 stuff bits
     assert protocol.worst_case_frame_bits(0) == 55 and protocol.worst_case_frame_bits(8, extended=True) == 160
-    assert protocol.bus_load(1_000_000, 0.005) == pytest.approx(0.2187)
-    assert protocol.bus_load(500_000, 0.005) == pytest.approx(0.4374)
-    assert protocol.bus_load(1_000_000, 0.005, frames_per_step=6 + 0.1) == pytest.approx(0.1647)
+    default = load_design()  # Ts = 5 ms, 1 Mbit/s
+    assert busload.bus_load(default) == pytest.approx(0.2187)
+    assert busload.bus_load(default, 500_000) == pytest.approx(0.4374)
+    six = [busload.Stream("six frames and the heartbeat's two", "both", 8, 6 + 2 / 20)]
+    assert busload.bits_per_step(six) / (1_000_000 * 0.005) == pytest.approx(0.1647)
     doc = (REPO / "docs" / "protocol.md").read_text()
     for figure in ("135 bit", "21.9 %", "43.7 %", "16.5 %", "32.9 %"):
         assert figure in doc

@@ -57,13 +57,14 @@
 #endif
 /* ODrive profile, the freshness watchdog of each axis (in RUN, control periods):
  * no valid Get_Encoder_Estimates for this many periods, or no Heartbeat for
- * FW_ODRIVE_HEARTBEAT_STALE_TICKS (three of ODrive's default 100 ms periods at
- * Ts = 5 ms), latches FAULT NODE_STALE. 4 periods as the sensor watchdog
- * (MODE_WATCHDOG_PERIODS) with encoder estimates every Ts. */
+ * FW_ODRIVE_HEARTBEAT_STALE_TICKS (bus_config.h: three of ODrive's default
+ * 100 ms periods at the design's Ts), latches FAULT NODE_STALE. 4 periods as
+ * the sensor watchdog (MODE_WATCHDOG_PERIODS) with encoder estimates every Ts.
+ * FW_HEARTBEAT_TICKS (bus_config.h): the 100 ms heartbeat at the design's Ts. */
 #define FW_ODRIVE_ENC_STALE_TICKS (4u)
-#define FW_ODRIVE_HEARTBEAT_STALE_TICKS (60u)
-/* Heartbeat period in ticks: 20 x 5 ms = 100 ms. */
-#define FW_HEARTBEAT_TICKS (20u)
+#if !defined(FW_HEARTBEAT_TICKS) || !defined(FW_ODRIVE_HEARTBEAT_STALE_TICKS)
+#error "bus_config.h defines the tick counts of the fixed periods: regenerate it with twmr codegen"
+#endif
 /* TorqueCommand/FwTelemetry.SensorCounter of a frame that answers no sensor set. */
 #define FW_UNSOLICITED (0x0Fu)
 /* FwTelemetry.S1/S2 are 24-bit: saturate to +-(2^23 - 1). */

@@ -19,6 +19,12 @@
 #define ODRIVE_DIRECTION_RIGHT (-1)
 /* gear ratio 1 (motor turns per wheel turn), motor torque limit 60 N*m */
 
+/* The fixed periods in control ticks at Ts = 5 ms (twmr.wire.periods): the firmware's
+ * FwStatus + FwRejects heartbeat every 100 ms; an ODrive axis is stale after three of its 100 ms
+ * heartbeats missed in a row. */
+#define FW_HEARTBEAT_TICKS 20u
+#define FW_ODRIVE_HEARTBEAT_STALE_TICKS 60u
+
 /* motor turns -> enc_*_raw (4096 counts per wheel turn): x 4096 */
 #define ODRIVE_SCALE_POS_MUL 2147483648u
 #define ODRIVE_SCALE_POS_SHIFT 19

@@ -46,11 +46,9 @@ from twmr.sim.sensors import ENC_LSB_RAD, SPEED_LSB_RADPS, RawInput
 from twmr.wire import e2e as e2e
 from twmr.wire import imuframe as imuframe
 from twmr.wire import odrive as odrive
+from twmr.wire import periods as periods
 from twmr.wire.odrive import AxisError, AxisState, ControlMode, InputMode
 from twmr.wire.transport import Frame
-
-#: ODrive's default heartbeat period.
-HEARTBEAT_PERIOD_S = 0.1
 
 
 @dataclass
@@ -133,7 +131,7 @@ class SimulatedAxis:
         if t_s + 1e-12 >= self.next_heartbeat_s:
             data = odrive.encode_heartbeat(self.axis_error, self.axis_state)
             out.append((odrive.frame_id(self.node_id, odrive.HEARTBEAT), data))
-            self.next_heartbeat_s += HEARTBEAT_PERIOD_S
+            self.next_heartbeat_s += periods.ODRIVE_HEARTBEAT_PERIOD_S
         return out
 
     # --------------------------------------------------------------------------- output ----

@@ -32,9 +32,7 @@ from twmr.control.designfile import BusConfig
 from twmr.fixedpoint.formats import FixedPointDesign, OismcConfig
 from twmr.mirror.fwconst import (
     CLOCK_MAX_ADVANCE,
-    HEARTBEAT_TICKS,
     ODRIVE_ENC_STALE_TICKS,
-    ODRIVE_HEARTBEAT_STALE_TICKS,
     REJECT_CLASSES,
     S_WIRE_FRAC,
     S_WIRE_MAX,
@@ -50,6 +48,7 @@ from twmr.sim.sensors import RawInput
 from twmr.wire import e2e as e2e
 from twmr.wire import imuframe as imuframe
 from twmr.wire import odrive as odrive
+from twmr.wire import periods as periods
 from twmr.wire import protocol as proto_mod
 
 WRONG_ID, WRONG_DLC, BAD_CRC, REPEATED, SKIPPED, OUT_OF_RANGE = range(len(REJECT_CLASSES))
@@ -90,12 +89,18 @@ class _Tx:
 class _Axis:
     """``fw_axis``: one ODrive axis as the firmware sees it."""
 
+    hb_stale: int  # FW_ODRIVE_HEARTBEAT_STALE_TICKS: ticks at the design's Ts (twmr.wire.periods)
     enc_raw: int = 0
     speed_raw: int = 0
     enc_age: int = ODRIVE_ENC_STALE_TICKS
-    hb_age: int = ODRIVE_HEARTBEAT_STALE_TICKS
+    hb_age: int = 0
     axis_error: int = 0
     axis_state: int = 0
+
+    @classmethod
+    def at_boot(cls, hb_stale: int) -> _Axis:
+        """``fw_init``: both ages start stale, so that RUN needs fresh estimates and a heartbeat first."""
+        return cls(hb_stale, hb_age=hb_stale)
 
 
 @dataclass
@@ -104,13 +109,15 @@ class _OdriveNodes:
 
     bus: BusConfig
     est_cfg: est.EstConfig
+    hb_stale: int  # FW_ODRIVE_HEARTBEAT_STALE_TICKS of the design
     est_state: est.EstState = field(default_factory=est.EstState)
     est_out: est.EstOutput = field(default_factory=est.EstOutput)
-    axes: list[_Axis] = field(default_factory=lambda: [_Axis(), _Axis()])
+    axes: list[_Axis] = field(default_factory=list)
     f32_rejects: dict[str, int] = field(default_factory=lambda: {"nan": 0, "inf": 0, "denormal": 0, "range": 0})
     imu_counter: int = 0
 
     def __post_init__(self) -> None:
+        self.axes = [_Axis.at_boot(self.hb_stale), _Axis.at_boot(self.hb_stale)]
         b = self.bus
         self.nodes = (b.left_node_id, b.right_node_id)
         self.sides = ("left", "right")
@@ -121,7 +128,7 @@ class _OdriveNodes:
 
     def reset(self) -> None:
         self.est_state, self.est_out = est.EstState(), est.EstOutput()
-        self.axes = [_Axis(), _Axis()]
+        self.axes = [_Axis.at_boot(self.hb_stale), _Axis.at_boot(self.hb_stale)]
         self.f32_rejects = dict.fromkeys(self.f32_rejects, 0)
         self.imu_counter = 0
 
@@ -189,16 +196,25 @@ class FirmwareModel:
     """
 
     def __init__(
-        self, fx: FixedPointDesign | OismcConfig, *, clock_can: bool = True, s_frac: int | None = None
+        self,
+        fx: FixedPointDesign | OismcConfig,
+        *,
+        clock_can: bool = True,
+        s_frac: int | None = None,
+        ts_s: float | None = None,
     ) -> None:
         if isinstance(fx, FixedPointDesign):
             self.cfg = fx.config
             self.s_frac = fx.s_frac
+            ts_s = fx.design.ts_s
         else:
-            if s_frac is None:
-                raise ValueError("FirmwareModel needs s_frac with a bare OismcConfig")
+            if s_frac is None or ts_s is None:
+                raise ValueError("FirmwareModel needs s_frac and ts_s with a bare OismcConfig")
             self.cfg = fx
             self.s_frac = s_frac
+        #: The firmware's periods in ticks at this Ts (bus_config.h, generated from twmr.wire.periods).
+        self.heartbeat_ticks = periods.heartbeat_ticks(ts_s)
+        self.odrive_hb_stale = periods.odrive_heartbeat_stale_ticks(ts_s)
         self.clock_can = clock_can
         #: IDs whose frames are built (None: all); the others only advance their counters (a host that
         #: does not listen to them needs no bytes).
@@ -210,7 +226,7 @@ class FirmwareModel:
         self.nodes: _OdriveNodes | None = None
         self.rx_slots = RX_SLOTS
         if isinstance(fx, FixedPointDesign) and fx.design.bus.profile == "odrive":
-            self.nodes = _OdriveNodes(fx.design.bus, est.estimator_config(fx.design))
+            self.nodes = _OdriveNodes(fx.design.bus, est.estimator_config(fx.design), self.odrive_hb_stale)
             self.rx_slots = {proto_mod.HOST_COMMAND_ID: 0, proto_mod.SIM_CLOCK_ID: 4}
             self._seeds[imuframe.IMU_SAMPLE_ID] = e2e.data_id_seed(imuframe.data_id())
         self.reset()
@@ -388,12 +404,12 @@ class FirmwareModel:
             for ax in self.nodes.axes:
                 # stale after that many whole periods without one (fw_odrive_tick: ages saturate one past it)
                 ax.enc_age = min(ax.enc_age + 1, ODRIVE_ENC_STALE_TICKS + 1)
-                ax.hb_age = min(ax.hb_age + 1, ODRIVE_HEARTBEAT_STALE_TICKS + 1)
-                stale = stale or ax.enc_age > ODRIVE_ENC_STALE_TICKS or ax.hb_age > ODRIVE_HEARTBEAT_STALE_TICKS
+                ax.hb_age = min(ax.hb_age + 1, ax.hb_stale + 1)
+                stale = stale or ax.enc_age > ODRIVE_ENC_STALE_TICKS or ax.hb_age > ax.hb_stale
             if stale and self.mode == proto_mod.Mode.RUN:
                 self._latch(proto_mod.Fault.NODE_STALE, tx)
         self.ticks_since_heartbeat += 1
-        if self.ticks_since_heartbeat >= HEARTBEAT_TICKS:
+        if self.ticks_since_heartbeat >= self.heartbeat_ticks:
             self.ticks_since_heartbeat = 0
             tx.status = True
             tx.rejects = True

@@ -7,7 +7,7 @@ holds at ``[bus] bitrate_bps``:
 
 * ``twmr``: the three sensor frames and a HostCommand from the host; the
   firmware's TorqueCommand, FwStatus, FwTelemetry and FwRejects; the 100 ms
-  heartbeat's FwStatus + FwRejects (``protocol.FRAMES_PER_STEP_WORST``,
+  heartbeat's FwStatus + FwRejects (every ``periods.heartbeat_ticks(Ts)`` ticks;
   docs/protocol.md "Bus load").
 * ``odrive``: the IMU Sample (HIL or a CAN IMU node) and the HostCommand;
   the firmware's two Set_Input_Torque and its own FwStatus, FwTelemetry,
@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 from twmr.control.designfile import DesignFile
 from twmr.wire import odrive as odrive
+from twmr.wire import periods as periods
 from twmr.wire import protocol as protocol
 
 
@@ -39,23 +40,23 @@ class Stream(NamedTuple):
     per_step: float
 
 
-def _twmr_streams() -> list[Stream]:
-    """The twmr profile's frames per period (their sum is ``protocol.FRAMES_PER_STEP_WORST``)."""
+def _twmr_streams(ts_s: float) -> list[Stream]:
+    """The twmr profile's frames per period at Ts = ``ts_s``."""
     n = protocol.FRAME_LEN
     return [
         Stream("Imu, WheelLeft, WheelRight", "host", n, 3.0),
         Stream("HostCommand", "host", n, 1.0),
         Stream("TorqueCommand", "firmware", n, 1.0),
         Stream("FwStatus, FwTelemetry, FwRejects", "firmware", n, 3.0),
-        Stream("FwStatus + FwRejects (heartbeat)", "firmware", n, 2.0 / protocol.HEARTBEAT_TICKS),
+        Stream("FwStatus + FwRejects (heartbeat)", "firmware", n, 2.0 / periods.heartbeat_ticks(ts_s)),
     ]
 
 
 def streams(df: DesignFile) -> list[Stream]:
     """Every message of ``df``'s bus profile with its worst-case frames per control period."""
     if df.bus.profile != "odrive":
-        return _twmr_streams()
-    own = [s for s in _twmr_streams() if s.message not in ("Imu, WheelLeft, WheelRight", "TorqueCommand")]
+        return _twmr_streams(df.ts_s)
+    own = [s for s in _twmr_streams(df.ts_s) if s.message not in ("Imu, WheelLeft, WheelRight", "TorqueCommand")]
     sender = {"Set_Input_Torque": "firmware", "Get_Encoder_Estimates": "ODrive axes", "Heartbeat": "ODrive axes",
               "Imu": "host (IMU Sample)"}  # fmt: skip
     cansimple = [Stream(m, sender[m], 8, n) for m, n in odrive.frames_per_step(df).items()]

@@ -32,6 +32,7 @@ from twmr.control.designfile import BusConfig, DesignFile
 from twmr.errors import ProtocolError
 from twmr.files import REPO_ROOT
 from twmr.fixedpoint import f32q as f32q
+from twmr.wire import periods as periods
 from twmr.wire import protocol as protocol
 
 #: The contract: firmware/can/odrive.dbc in the repository.
@@ -309,6 +310,12 @@ def generate_config(df: DesignFile) -> dict[str, bytes]:
         f"/* gear ratio {b.gear_ratio:g} (motor turns per wheel turn), motor torque limit "
         f"{b.motor_torque_limit_nm:g} N*m */",
         "",
+        f"/* The fixed periods in control ticks at Ts = {df.ts_s * 1e3:g} ms (twmr.wire.periods): the firmware's",
+        " * FwStatus + FwRejects heartbeat every 100 ms; an ODrive axis is stale after three of its 100 ms",
+        " * heartbeats missed in a row. */",
+        f"#define FW_HEARTBEAT_TICKS {periods.heartbeat_ticks(df.ts_s)}u",
+        f"#define FW_ODRIVE_HEARTBEAT_STALE_TICKS {periods.odrive_heartbeat_stale_ticks(df.ts_s)}u",
+        "",
         f"/* motor turns -> enc_*_raw (4096 counts per wheel turn): x {float(sc.pos.value):.10g} */",
         f"#define ODRIVE_SCALE_POS_MUL {sc.pos.k_mul}u",
         f"#define ODRIVE_SCALE_POS_SHIFT {sc.pos.k_shift}",
@@ -337,7 +344,7 @@ def frames_per_step(df: DesignFile, *, imu_frame: bool = True) -> dict[str, floa
     out = {
         "Set_Input_Torque": 2.0,
         "Get_Encoder_Estimates": 2.0 * df.bus.encoder_rate_hz * ts,
-        "Heartbeat": 2.0 * ts / 0.1,
+        "Heartbeat": 2.0 * ts / periods.ODRIVE_HEARTBEAT_PERIOD_S,
     }
     if imu_frame:
         out["Imu"] = 1.0

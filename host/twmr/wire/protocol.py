@@ -632,15 +632,6 @@ def protocol(path: Path = DBC_PATH) -> TwmrProtocol:
 
 
 # ---------------------------------------------------------------------- bus load ----
-#: Frames on the bus per control step, worst case (docs/protocol.md, "Bus load"): 3 sensor frames and a
-#: HostCommand from the host; TorqueCommand, FwStatus, FwTelemetry and a FwRejects from the firmware; plus the
-#: heartbeat's FwStatus + FwRejects every HEARTBEAT_TICKS ticks.
-#: fw.h FW_HEARTBEAT_TICKS: the firmware's FwStatus + FwRejects heartbeat period in control ticks (the wire
-#: layer sits below twmr.mirror.fwconst, which reads the header; tests/test_holes_constants.py pins both).
-HEARTBEAT_TICKS = 20
-FRAMES_PER_STEP_WORST = 3 + 1 + 3 + 1 + 2 / HEARTBEAT_TICKS
-
-
 def worst_case_frame_bits(data_bytes: int = FRAME_LEN, *, extended: bool = False) -> int:
     """Bit times of one classic CAN data frame with the most stuff bits it can have.
 
@@ -654,11 +645,6 @@ def worst_case_frame_bits(data_bytes: int = FRAME_LEN, *, extended: bool = False
         raise ProtocolError(f"classic CAN carries 0..8 data bytes, not {data_bytes}")
     g = 54 if extended else 34
     return g + 8 * data_bytes + 13 + (g + 8 * data_bytes - 1) // 4
-
-
-def bus_load(bitrate_bps: float, ts_s: float, frames_per_step: float = FRAMES_PER_STEP_WORST) -> float:
-    """Fraction of the bus taken by ``frames_per_step`` 8-byte frames every ``ts_s`` (worst-case stuffing)."""
-    return frames_per_step * worst_case_frame_bits() / (bitrate_bps * ts_s)
 
 
 # ------------------------------------------------------------------ C generation ----
