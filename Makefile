@@ -103,7 +103,7 @@ test-guest:
 
 ## mutate: the full mutation run of the core (mutmut over the Python core modules, universalmutator over
 ## firmware/core), a module at a time, one mutant at a time (MUTATE_JOBS=N for more); writes the score per
-## module to docs/testing.md and the mutant ids to docs/mutants.json. Long: hours on a shared 2-core machine.
+## module to docs/testing.md and the verdicts to docs/mutation/MODULE.json. Long: hours on a shared 2-core machine.
 mutate: setup-python
 	$(PY) tools/mutate.py run
 

@@ -2,9 +2,11 @@
 
 The per-module test map, the seed and the timeouts live in pyproject.toml [tool.twmr-mutate] (one config);
 the documented equivalent mutants live in docs/testing.md (one line each, between the EQUIVALENT markers),
-and this driver writes the per-module scores into the same page (between the SCORES markers).
+and this driver writes the per-module scores into the same page (between the SCORES markers). The verdicts of
+the last full run are committed, one small JSON per module (docs/mutation/MODULE.json): the score table and
+the CI sample's mutant ids are both derived from them, so a fresh clone reports what was measured.
 
-    python tools/mutate.py run [--module M ...]   # full run, a module at a time; writes build/mutate/results/*.json
+    python tools/mutate.py run [--module M ...]   # full run, a module at a time; writes docs/mutation/M.json
     python tools/mutate.py report                 # the score table of docs/testing.md from those results
     python tools/mutate.py sample [--seed N]      # a seeded sample (CI): exit 1 on a survivor not documented
     python tools/mutate.py check MUTANT_ID ...    # re-test given mutants against today's tests
@@ -33,7 +35,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = ROOT / "build" / "mutate"
-RESULTS = BUILD / "results"
+# Committed: the table and the sample are derived from these verdicts, never from build/ (not in a clone).
+RESULTS = ROOT / "docs" / "mutation"
 TESTING_MD = ROOT / "docs" / "testing.md"
 VENV_BIN = Path(sys.executable).parent
 # What a staged tree needs besides the package: the DBC, the C, the rig files, the designs (REPO_ROOT is parents[3]).
@@ -166,7 +169,7 @@ def run_python(mod: Module, jobs: int) -> dict:
         if status not in STATUS_KILLED and _function_of(mid) in at_import:
             statuses[mid] = _test_one(mid, cache)
     wall = time.monotonic() - t0
-    return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "mutants": statuses}
+    return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "load_avg": _load(), "mutants": statuses}
 
 
 def _mutmut_statuses(stage: Path) -> dict[str, str]:
@@ -318,11 +321,11 @@ def run_c(mod: Module, only: list[int] | None = None) -> dict:
                         "mutants": statuses,
                         "unchecked": wanted - tested,
                     }
-                    RESULTS.mkdir(parents=True, exist_ok=True)
-                    (RESULTS / f"{mod.name}.json").write_text(json.dumps(partial, indent=1, sort_keys=True))
+                    save_result(partial)
         finally:
             target.write_bytes(original)
-    return {"module": mod.name, "kind": "c", "wall_s": round(time.monotonic() - t0, 1), "mutants": statuses}
+    wall = round(time.monotonic() - t0, 1)
+    return {"module": mod.name, "kind": "c", "wall_s": wall, "load_avg": _load(), "mutants": statuses}
 
 
 # --- scores ----------------------------------------------------------------------------------------------------
@@ -345,24 +348,33 @@ def score(result: dict, equiv: dict[str, str]) -> tuple[int, int, int, list[str]
     return killed, equivalent, counted, survivors
 
 
+def _load() -> list[float]:
+    """The 1/5/15-minute load average at the end of a run: the wall time means little without it."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
 def load_results() -> dict[str, dict]:
-    return {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
+    return {p.name.removesuffix(".json"): json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
 
 
-def write_report() -> int:
-    equiv = equivalents()
-    results = load_results()
+def save_result(res: dict) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{res['module']}.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
+
+
+def score_table(results: dict[str, dict], equiv: dict[str, str]) -> tuple[str, int]:
+    """The SCORES block of docs/testing.md and how many modules are below the floor (or not run)."""
     floor = float(config()["floor_percent"])
     rows = [
-        "| module | mutants | killed | equivalent | survived | score | wall (s) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| module | mutants | killed | equivalent | survived | score | wall (s) | load avg |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     below = 0
     for mod in modules():
         res = results.get(mod.name)
         label = f"`{'host/twmr/' if mod.kind == 'py' else 'firmware/core/'}{mod.path}`"
         if res is None:
-            rows.append(f"| {label} | not run | | | | | |")
+            rows.append(f"| {label} | not run | | | | | | |")
             below += 1
             continue
         k, e, n, surv = score(res, equiv)
@@ -370,11 +382,19 @@ def write_report() -> int:
         below += pct < floor or bool(res.get("unchecked"))
         count = f"{n} of {n + res['unchecked']} (run interrupted)" if res.get("unchecked") else str(n)
         wall = res["wall_s"] if res["wall_s"] is not None else "-"
-        rows.append(f"| {label} | {count} | {k} | {e} | {len(surv)} | {pct:.1f} % | {wall} |")
+        load = f"{res['load_avg'][0]:.1f}" if res.get("load_avg") else "-"
+        rows.append(f"| {label} | {count} | {k} | {e} | {len(surv)} | {pct:.1f} % | {wall} | {load} |")
+    return "\n".join(rows), below
+
+
+def write_report() -> int:
+    equiv = equivalents()
+    results = load_results()
+    table, below = score_table(results, equiv)
     text = TESTING_MD.read_text()
     head, rest = text.split("<!-- SCORES:BEGIN -->", 1)
     _, tail = rest.split("<!-- SCORES:END -->", 1)
-    TESTING_MD.write_text(head + "<!-- SCORES:BEGIN -->\n" + "\n".join(rows) + "\n<!-- SCORES:END -->" + tail)
+    TESTING_MD.write_text(head + "<!-- SCORES:BEGIN -->\n" + table + "\n<!-- SCORES:END -->" + tail)
     for name, res in results.items():
         surv = score(res, equiv)[3]
         if surv:
@@ -439,7 +459,7 @@ def sample(seed: int, per_module: int, per_c_module: int) -> int:
     missing = [mod.name for mod in modules() if not results.get(mod.name)]
     if missing:
         # Said, not failed: the score table shows these modules as "not run", and make mutate fails on it.
-        print(f"mutate: no mutants recorded for {', '.join(missing)} in docs/mutants.json (run make mutate)")
+        print(f"mutate: no mutants recorded for {', '.join(missing)} in docs/mutation/ (run make mutate)")
     for mod in modules():
         ids = sorted(results.get(mod.name, []))
         want = per_c_module if mod.kind == "c" else per_module  # a C mutant costs a build of the core tests
@@ -465,16 +485,10 @@ def sample(seed: int, per_module: int, per_c_module: int) -> int:
 
 
 def load_committed_ids() -> dict[str, list[str]]:
-    """The mutant ids of the last full run, committed with the scores (docs/mutants.json)."""
-    path = ROOT / "docs" / "mutants.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
-def _write_ids() -> None:
-    ids = load_committed_ids()
-    for name, res in load_results().items():
-        ids[name] = sorted(m for m, s in res["mutants"].items() if s != "invalid")
-    (ROOT / "docs" / "mutants.json").write_text(json.dumps(ids, indent=0, sort_keys=True) + "\n")
+    """The mutant ids of the last full run per module (the counted ones), from the committed verdicts."""
+    return {
+        name: sorted(m for m, s in res["mutants"].items() if s != "invalid") for name, res in load_results().items()
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -499,18 +513,16 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [n for n in names if n not in known]
         if unknown:
             ap.error(f"unknown module {unknown[0]!r}; known: {', '.join(known)}")
-        RESULTS.mkdir(parents=True, exist_ok=True)
         for name in names:
             mod = known[name]
             print(f"mutate: {name} ...", flush=True)
             res = run_python(mod, args.jobs) if mod.kind == "py" else run_c(mod)
-            (RESULTS / f"{name}.json").write_text(json.dumps(res, indent=1, sort_keys=True))
+            save_result(res)
             k, e, n, surv = score(res, equivalents())
             print(
                 f"mutate: {name}: {n} mutants, {k} killed, {e} equivalent, {len(surv)} survived, {res['wall_s']} s",
                 flush=True,
             )
-        _write_ids()
         return write_report()
     if args.cmd == "report":
         return write_report()
@@ -518,9 +530,7 @@ def main(argv: list[str] | None = None) -> int:
         mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
         if mod is None:
             ap.error(f"unknown Python module {args.module!r}")
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / f"{mod.name}.json").write_text(json.dumps(collect_python(mod), indent=1, sort_keys=True))
-        _write_ids()
+        save_result(collect_python(mod))
         return write_report()
     if args.cmd == "sample":
         seed = args.seed if args.seed is not None else int(cfg["seed"])
@@ -537,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
         res = results.get(_module_of(mid).name)
         if res is not None and mid in res["mutants"]:
             res["mutants"][mid] = status
-            (RESULTS / f"{res['module']}.json").write_text(json.dumps(res, indent=1, sort_keys=True))
+            save_result(res)
     write_report()
     return worst
 
