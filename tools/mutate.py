@@ -100,15 +100,19 @@ def _stage(dest: Path) -> None:
         shutil.copytree(ROOT / d, dest / d, ignore=ignore)
     for name in TREE_FILES:
         shutil.copy2(ROOT / name, dest / name)
+    _no_deadline(dest / "tests")
+    shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
+
+
+def _no_deadline(tests: Path) -> None:
     # A mutant is judged on behaviour, not on speed: on a loaded machine hypothesis' default 200 ms deadline
     # fails tests at random, which would count as kills. Tests that set their own deadline keep it.
-    with open(dest / "tests" / "conftest.py", "a") as f:
+    with open(tests / "conftest.py", "a") as f:
         f.write(
             "\n\nimport hypothesis as _hypothesis  # appended by tools/mutate.py (staged copy only)\n\n"
             '_hypothesis.settings.register_profile("mutate", deadline=None)\n'
             '_hypothesis.settings.load_profile("mutate")\n'
         )
-    shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
 
 
 def _pytest_env(stage: Path) -> dict[str, str]:
@@ -170,6 +174,50 @@ def run_python(mod: Module, jobs: int) -> dict:
             statuses[mid] = _test_one(mid, cache)
     wall = time.monotonic() - t0
     return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "load_avg": _load(), "mutants": statuses}
+
+
+def rerun_python(mod: Module, ids: list[str], jobs: int) -> dict[str, str]:
+    """mutmut's own run of the given mutants in the module's stage of the last full run, with today's tests.
+
+    The stage keeps its mutants and its stats (which tests call which function); mutmut collects stats for the
+    new tests only and runs the named mutants forked, as in the full run (a fresh process per mutant, as
+    ``check`` does, costs a new interpreter, numpy and test collection each). Needs an unchanged module source.
+    """
+    stage = BUILD / "py" / mod.name
+    staged_src = stage / "src" / "twmr" / mod.path
+    if not (stage / "mutants").is_dir() or staged_src.read_bytes() != (ROOT / "host" / "twmr" / mod.path).read_bytes():
+        raise SystemExit(f"mutate: no stage of {mod.name} with today's source: run `run --module {mod.name}`")
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis")
+    for dest in (stage / "tests", stage / "mutants" / "tests"):
+        shutil.rmtree(dest, ignore_errors=True)
+        shutil.copytree(ROOT / "tests", dest, ignore=ignore)
+        _no_deadline(dest)
+    # Today's test selection: the map's globs (tests/test_mut_M*.py) were expanded when the stage was made, before
+    # the files written against its survivors existed. mutmut sees the changed selection and collects its stats
+    # (which tests call which function) anew, once, before the named mutants.
+    shutil.copy2(ROOT / "pyproject.toml", stage / "pyproject.toml")
+    with open(stage / "pyproject.toml", "a") as f:
+        f.write(_mutmut_section(mod))
+    env = dict(os.environ)
+    env.pop("TWMR_REQUIRE_MARKERS", None)
+    with open(stage / "mutmut-rerun.log", "w") as out:
+        subprocess.run(
+            [str(VENV_BIN / "mutmut"), "run", "--max-children", str(jobs), *ids],
+            cwd=stage,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            check=False,
+        )
+    statuses = _mutmut_statuses(stage)
+    out_ids = {mid: statuses.get(mid, "stale") for mid in ids}
+    # As in the full run: a survivor in code that runs at import is re-tested in a fresh process.
+    cache = {mod.name: stage}
+    at_import = _called_at_import(ROOT / "host" / "twmr" / mod.path)
+    for mid, status in out_ids.items():
+        if status not in STATUS_KILLED and _function_of(mid) in at_import:
+            out_ids[mid] = _test_one(mid, cache)
+    return out_ids
 
 
 def _mutmut_statuses(stage: Path) -> dict[str, str]:
@@ -503,6 +551,11 @@ def main(argv: list[str] | None = None) -> int:
     p_s.add_argument("--per-module", type=int, default=None)
     p_col = sub.add_parser("collect", help="record the verdicts so far of an interrupted Python module run")
     p_col.add_argument("module")
+    p_r = sub.add_parser(
+        "rerun", help="re-run a Python module's recorded survivors with today's tests (mutmut, in its stage)"
+    )
+    p_r.add_argument("module")
+    p_r.add_argument("--jobs", type=int, default=int(os.environ.get("MUTATE_JOBS", "1")))
     p_c = sub.add_parser("check", help="re-test mutants by id against today's tests")
     p_c.add_argument("ids", nargs="+")
     args = ap.parse_args(argv)
@@ -531,6 +584,24 @@ def main(argv: list[str] | None = None) -> int:
         if mod is None:
             ap.error(f"unknown Python module {args.module!r}")
         save_result(collect_python(mod))
+        return write_report()
+    if args.cmd == "rerun":
+        mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
+        res = load_results().get(args.module)
+        if mod is None or res is None:
+            ap.error(f"no recorded Python module run {args.module!r} (docs/mutation/)")
+        equiv = equivalents()
+        ids = sorted(m for m, st in res["mutants"].items() if st not in STATUS_KILLED | {"invalid"} and m not in equiv)
+        t0 = time.monotonic()
+        new = rerun_python(mod, ids, args.jobs) if ids else {}
+        res["mutants"].update(new)
+        res["rerun"] = {"mutants": len(ids), "wall_s": round(time.monotonic() - t0, 1), "load_avg": _load()}
+        save_result(res)
+        k, e, n, surv = score(res, equiv)
+        print(
+            f"mutate: {mod.name}: re-ran {len(ids)} survivors; now {n} mutants, {k} killed, {e} equivalent, "
+            f"{len(surv)} survived"
+        )
         return write_report()
     if args.cmd == "sample":
         seed = args.seed if args.seed is not None else int(cfg["seed"])
