@@ -120,6 +120,7 @@ def test_the_effort_of_a_fixed_step_run_is_measured_at_the_integrator_step() -> 
     assert (coarse.total_variation, coarse.reversals_per_s) == (0.0, 0.0)
     one = evaluate(_result(t, np.zeros((3, 6)), u, t_fine=t_fine[:1], u_fine=u_fine[:1])).inputs["torque_left"]
     assert one.total_variation == 0.0
+    assert one.energy == pytest.approx(1.0)  # a single fine sample is no grid: the output grid's 1 N m over 1 s
     assert evaluate(_result(t, np.zeros((3, 6)), u, u_fine=u_fine)).inputs["torque_left"].total_variation == 0.0
     two = evaluate(_result(t, np.zeros((3, 6)), u, t_fine=t_fine[:2], u_fine=u_fine[:2])).inputs["torque_left"]
     assert two.total_variation == 2.0  # two fine samples are a grid
@@ -313,3 +314,14 @@ def test_a_response_that_starts_past_90_percent_reads_its_settling_band_from_the
     info = stepinfo(t, [0.95, 1.0, 1.0], 1.0)
     assert info.rise_time_s == 0.0
     assert (info.settling_min, info.settling_max) == (0.95, 1.0)
+
+
+def test_a_reference_change_two_samples_before_the_end_still_gives_a_step() -> None:
+    v = step_view(np.array([0.0, 1.0, 2.0]), np.array([0.0, 0.0, 0.5]), np.array([0.0, 1.0, 1.0]))
+    assert not isinstance(v, str)
+    np.testing.assert_allclose(v.y, [0.0, 0.5])
+
+
+def test_the_duration_is_measured_from_the_first_sample() -> None:
+    t = np.array([1.0, 2.0, 3.5])
+    assert evaluate(_result(t, np.ones((3, 6)), np.zeros((3, 2)))).duration_s == 2.5
