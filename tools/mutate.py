@@ -250,18 +250,50 @@ def _c_mutants(mod: Module) -> list[Path]:
     return files
 
 
+_ODRIVE_CONFIG: dict[Path, Path] = {}
+
+
+def _odrive_config(stage: Path) -> Path:
+    """The staged tree's generated constants of design/odrive.toml (its bus_config.h selects BUS_PROFILE_ODRIVE)."""
+    if stage not in _ODRIVE_CONFIG:
+        code = (
+            "import sys; from twmr.control.designfile import load_design; from twmr.target.build import config_dir;"
+            "print(config_dir(load_design(sys.argv[1])))"
+        )
+        out = subprocess.run(
+            [str(VENV_BIN / "python"), "-c", code, str(stage / "design" / "odrive.toml")],
+            env=_pytest_env(stage),
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        _ODRIVE_CONFIG[stage] = Path(out.strip())
+    return _ODRIVE_CONFIG[stage]
+
+
 def _compiles(stage: Path, mod: Module) -> bool:
-    """A mutant that the core's own flags reject (-Werror, -Wconversion) is not a mutant a build would ship."""
-    inc = ["-I", str(stage / "firmware" / "core"), "-I", str(stage / "firmware" / "generated")]
+    """A mutant that the core's own flags reject (-Werror, -Wconversion) is not a mutant a build would ship.
+
+    A source with BUS_PROFILE sections is checked in both bus profiles: a mutant inside the ODrive
+    sections must compile there too (the default profile's preprocessor drops those lines).
+    """
+    core, generated = stage / "firmware" / "core", stage / "firmware" / "generated"
     flags = subprocess.run(
         ["make", "-s", "-f", str(stage / "firmware" / "sources.mk"), "print-TWMR_WARN"],
         capture_output=True,
         text=True,
         check=True,
     ).stdout.split()
-    src = stage / "firmware" / "core" / mod.path
-    r = subprocess.run(["gcc", *flags, *inc, "-fsyntax-only", str(src)], capture_output=True, check=False)
-    return r.returncode == 0
+    src = core / mod.path
+    configs = [generated]
+    if "BUS_PROFILE" in src.read_text():
+        configs.append(_odrive_config(stage))
+    for cfg_dir in configs:
+        inc = ["-I", str(core), "-I", str(cfg_dir), "-I", str(generated)]
+        r = subprocess.run(["gcc", *flags, *inc, "-fsyntax-only", str(src)], capture_output=True, check=False)
+        if r.returncode != 0:
+            return False
+    return True
 
 
 def _run_tests(stage: Path, tests: tuple[str, ...], timeout_s: float) -> str:

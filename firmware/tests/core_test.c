@@ -522,6 +522,57 @@ static void test_the_firmware_clock_ages_a_value_too(void)
     CHECK(spy_steps == 1u && fw.proto.stale_sets == 0u);
 }
 
+/* An out-of-range Imu of a newer set (reordered ahead of the wheels of the set before): the older Imu
+ * value, one set old by its counter and not aged by the clock, is no fresher than the bad one. */
+static void test_a_bad_value_of_a_newer_set_stops_the_older_one_filling_in(void)
+{
+    can_frame_t f;
+    start_running();
+    send_set(1u);
+    CHECK(spy_steps == 2u);
+    f = imu(3u, -32768, 0, 0); /* out of range; counter 1 -> 3 is inside the window */
+    feed(&f);
+    CHECK(fw.proto.rejects[PROTO_REJ_OUT_OF_RANGE] == 1u);
+    f = wheel(0, 2u, 1, 1);
+    feed(&f);
+    f = wheel(1, 2u, 1, 1); /* set 2 without an Imu: the one of set 1 would be one set old */
+    feed(&f);
+    CHECK(spy_steps == 2u && fw.proto.stale_sets == 0u);
+    send_set(4u); /* a whole set runs again */
+    CHECK(spy_steps == 3u);
+}
+
+/* The alive counter wraps after 15 sets: an Imu value of set 0 is not the value of set 15 (counter 0
+ * again), even while the firmware's clock stands still (no period passed to age it). */
+static void test_a_value_fifteen_sets_old_is_not_taken_for_this_sets_value(void)
+{
+    can_frame_t f;
+    unsigned k;
+    start_running(); /* set 0 with its Imu; then only wheels, and no tick */
+    for (k = 1u; k <= 15u; k++) {
+        f = wheel(0, (uint8_t)(k % 15u), 1, 1);
+        feed(&f);
+        f = wheel(1, (uint8_t)(k % 15u), 1, 1);
+        feed(&f);
+    }
+    CHECK(rejects_sum() == 0u);
+    CHECK(spy_steps == 2u && fw.proto.stale_sets == 1u); /* set 1 took the Imu of set 0; no later one */
+}
+
+/* proto_e2e_protect writes the counter's low nibble and keeps the signal bits of byte 1's high nibble
+ * (proto.h), whatever the counter argument holds above bit 3. */
+static void test_e2e_protect_keeps_the_high_nibble_of_byte_1(void)
+{
+    unsigned c;
+    for (c = 0u; c < 256u; c++) {
+        uint8_t d[8] = {0u, 0xA5u, 1u, 2u, 3u, 4u, 5u, 6u};
+        proto_e2e_protect(TWMR_IMU_E2E_DATA_ID, d, (uint8_t)c);
+        CHECK(d[1] == (uint8_t)(0xA0u | (c & 0x0Fu)));
+        CHECK(d[0] == proto_e2e_crc(TWMR_IMU_E2E_DATA_ID, d));
+        CHECK(d[2] == 1u && d[7] == 6u);
+    }
+}
+
 static void test_a_lost_wheel_right_or_a_bad_value_still_costs_the_set(void)
 {
     can_frame_t f;
@@ -1140,6 +1191,157 @@ static void test_clock_lost_latches_fault_only_in_run(void)
     CHECK(fw.mode.mode == FW_MODE_IDLE);
 }
 
+/* What a scripted run on a fw_init'ed state leaves: every emitted frame and the counters the
+ * accessors report. Used to compare a boot on zeroed memory with a boot on garbage. */
+#define TRACE_CAP 8192u
+typedef struct {
+    uint8_t bytes[TRACE_CAP];
+    size_t len;
+} trace_t;
+
+static void trace_put(trace_t *t_p, const void *p, size_t n)
+{
+    if (t_p->len + n <= TRACE_CAP) {
+        memcpy(&t_p->bytes[t_p->len], p, n);
+    }
+    t_p->len += n; /* past the cap: the length still differs if a run emits more */
+}
+
+static void trace_out(trace_t *t_p)
+{
+    unsigned i;
+    trace_put(t_p, &out.count, sizeof(out.count));
+    for (i = 0u; i < out.count; i++) {
+        trace_put(t_p, &out.frame[i].id, sizeof(out.frame[i].id));
+        trace_put(t_p, &out.frame[i].dlc, sizeof(out.frame[i].dlc));
+        trace_put(t_p, out.frame[i].data, 8u);
+    }
+}
+
+static void trace_counters(trace_t *t_p)
+{
+    uint32_t v[PROTO_REJ_CLASSES + 5u];
+    unsigned i;
+    for (i = 0u; i < (unsigned)PROTO_REJ_CLASSES; i++) {
+        v[i] = fw_rejects(&fw, (proto_reject_t)i);
+    }
+    v[PROTO_REJ_CLASSES] = fw_lost_frames(&fw);
+    v[PROTO_REJ_CLASSES + 1u] = fw_steps_done(&fw);
+    v[PROTO_REJ_CLASSES + 2u] = (uint32_t)fw_mode(&fw);
+    v[PROTO_REJ_CLASSES + 3u] = (uint32_t)fw_fault(&fw);
+    v[PROTO_REJ_CLASSES + 4u] = fw_clock_frames(&fw);
+    trace_put(t_p, v, sizeof(v));
+    trace_put(t_p, &spy_steps, sizeof(spy_steps));
+}
+
+/* fw_init on memory filled with `fill`, then traffic touching every counter and state: boot, a
+ * set in IDLE, enable, sets, each reject class, a lost frame, an incomplete set, a set closed with
+ * a fresh value, heartbeat ticks, identify, the SimClock, the watchdog, clear. */
+static void boot_and_run(uint8_t fill, trace_t *t_p)
+{
+    can_frame_t f;
+    unsigned k;
+    uint8_t c;
+    memset(&fw, fill, sizeof(fw));
+    spy_steps = 0u;
+    spy_resets = 0u;
+    fw_init(&fw, &spy_cfg);
+    t_p->len = 0u;
+    cmd_counter = 0u;
+    fw_on_boot(&fw, &out);
+    trace_out(t_p);
+    trace_counters(t_p); /* before any frame: every counter as booted */
+    f = imu(0u, 40, 41, 42); /* IMU alone, then a set closed with it (fresh) */
+    feed(&f);
+    trace_out(t_p);
+    f = wheel(0, 0u, 7, 8);
+    feed(&f);
+    f = wheel(1, 0u, 9, 10);
+    feed(&f);
+    trace_out(t_p);
+    send_command(MODE_REQ_ENABLE);
+    trace_out(t_p);
+    f = wheel(0, 1u, 11, 12);
+    feed(&f);
+    f = wheel(1, 1u, 13, 14); /* no IMU of set 1: completed with set 0's, if it is fresh */
+    feed(&f);
+    trace_out(t_p);
+    trace_counters(t_p);
+    for (c = 2u; c < 6u; c++) {
+        send_set(c);
+        trace_out(t_p);
+        tick();
+        trace_out(t_p);
+    }
+    f = imu(6u, 1, 2, 3);
+    f.dlc = 7u;
+    feed(&f); /* WRONG_DLC */
+    f = imu(6u, 1, 2, 3);
+    f.data[3] ^= 0x10u;
+    feed(&f); /* BAD_CRC */
+    f = imu(5u, 1, 2, 3);
+    feed(&f); /* REPEATED */
+    f = imu(6u, 1, 2, 3);
+    f.id = 0x108u;
+    feed(&f); /* WRONG_ID */
+    f = imu(6u, -32768, 2, 3);
+    feed(&f); /* OUT_OF_RANGE: set 6 poisoned */
+    f = wheel(0, 6u, 1, 1);
+    feed(&f);
+    trace_out(t_p);
+    trace_counters(t_p);
+    send_set(8u); /* counter 7 lost */
+    trace_out(t_p);
+    f = imu(9u, 5, 5, 5);
+    feed(&f);
+    f = imu(13u, 5, 5, 5); /* SKIPPED */
+    feed(&f);
+    send_set(14u);
+    trace_out(t_p);
+    trace_counters(t_p);
+    send_command(MODE_REQ_IDENTIFY);
+    trace_out(t_p);
+    for (k = 0u; k < 25u; k++) { /* the heartbeat, then the watchdog's FAULT */
+        tick();
+        trace_out(t_p);
+    }
+    trace_counters(t_p);
+    send_command(MODE_REQ_CLEAR_FAULT);
+    trace_out(t_p);
+    fw_set_clock(&fw, FW_CLOCK_CAN);
+    clock_counter = 0u;
+    clock_at(100u);
+    trace_out(t_p);
+    send_command(MODE_REQ_ENABLE);
+    for (k = 1u; k <= 3u; k++) {
+        clock_at(100u + k);
+        trace_out(t_p);
+        send_set((uint8_t)k);
+        trace_out(t_p);
+    }
+    trace_counters(t_p);
+}
+
+static trace_t trace_clean;
+static trace_t trace_dirty;
+
+static void test_init_on_garbage_memory_behaves_as_a_fresh_boot(void)
+{
+    static const uint8_t fills[] = {0xA5u, 0xFFu, 0x5Au, 0x01u};
+    unsigned i;
+    boot_and_run(0x00u, &trace_clean);
+    CHECK(trace_clean.len <= TRACE_CAP);
+    CHECK(fw_steps_done(&fw) > 0u && fw_lost_frames(&fw) > 0u); /* the script exercised what it says */
+    for (i = 0u; i < (unsigned)PROTO_REJ_CLASSES; i++) {
+        CHECK(fw_rejects(&fw, (proto_reject_t)i) > 0u);
+    }
+    for (i = 0u; i < sizeof(fills); i++) {
+        boot_and_run(fills[i], &trace_dirty);
+        CHECK(trace_dirty.len == trace_clean.len);
+        CHECK(memcmp(trace_dirty.bytes, trace_clean.bytes, trace_clean.len) == 0);
+    }
+}
+
 typedef struct {
     const char *name;
     void (*fn)(void);
@@ -1189,6 +1391,10 @@ static const test_case TESTS[] = {
     {"sim_clock_must_advance", test_sim_clock_must_advance},
     {"sim_clock_tick_wraps", test_sim_clock_tick_wraps},
     {"clock_lost_latches_fault_only_in_run", test_clock_lost_latches_fault_only_in_run},
+    {"init_on_garbage_memory_behaves_as_a_fresh_boot", test_init_on_garbage_memory_behaves_as_a_fresh_boot},
+    {"a_bad_value_of_a_newer_set_stops_the_older_one_filling_in", test_a_bad_value_of_a_newer_set_stops_the_older_one_filling_in},
+    {"a_value_fifteen_sets_old_is_not_taken_for_this_sets_value", test_a_value_fifteen_sets_old_is_not_taken_for_this_sets_value},
+    {"e2e_protect_keeps_the_high_nibble_of_byte_1", test_e2e_protect_keeps_the_high_nibble_of_byte_1},
 };
 #define N_TESTS (sizeof(TESTS) / sizeof(TESTS[0]))
 
