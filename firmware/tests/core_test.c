@@ -1097,6 +1097,19 @@ static void test_sim_clock_runs_every_period_it_reports(void)
     CHECK(out.frame[1].id == TWMR_FW_STATUS_FRAME_ID);
 }
 
+/* One SimClock frame may report several periods: the one control step before it credits the first
+ * of them only, so a frame that jumps 1 + MODE_WATCHDOG_PERIODS periods after one set misses
+ * MODE_WATCHDOG_PERIODS of them and latches the watchdog. */
+static void test_one_step_credits_one_period_of_a_multi_period_sim_clock(void)
+{
+    start_running_on_can_clock(); /* set 0 after the reference tick 0 */
+    clock_at(MODE_WATCHDOG_PERIODS); /* periods 1..N: the first credited by set 0, N - 1 missed */
+    CHECK(fw.mode.mode == FW_MODE_RUN && fw.mode.missed_periods == MODE_WATCHDOG_PERIODS - 1u);
+    send_set(1u);
+    clock_at(2u * MODE_WATCHDOG_PERIODS + 1u); /* N + 1 periods, one credited: N missed */
+    CHECK(fw.mode.mode == FW_MODE_FAULT && fw.mode.fault == FW_FAULT_WATCHDOG);
+}
+
 static void test_a_lost_sim_clock_frame_costs_no_period(void)
 {
     start_running_on_can_clock(); /* set 0 */
@@ -1395,6 +1408,7 @@ static const test_case TESTS[] = {
     {"a_bad_value_of_a_newer_set_stops_the_older_one_filling_in", test_a_bad_value_of_a_newer_set_stops_the_older_one_filling_in},
     {"a_value_fifteen_sets_old_is_not_taken_for_this_sets_value", test_a_value_fifteen_sets_old_is_not_taken_for_this_sets_value},
     {"e2e_protect_keeps_the_high_nibble_of_byte_1", test_e2e_protect_keeps_the_high_nibble_of_byte_1},
+    {"one_step_credits_one_period_of_a_multi_period_sim_clock", test_one_step_credits_one_period_of_a_multi_period_sim_clock},
 };
 #define N_TESTS (sizeof(TESTS) / sizeof(TESTS[0]))
 
