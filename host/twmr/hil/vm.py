@@ -17,6 +17,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from twmr.files import REPO_ROOT
+
 __all__ = [
     "GUEST_FAILED",
     "GUEST_NET_ADDR",
@@ -69,7 +71,7 @@ def vm_dir() -> Path:
     module lives in.
     """
     env = os.environ.get("TWMR_VM_DIR")
-    d = Path(env) if env else Path(__file__).resolve().parents[3] / "hil" / "vm"
+    d = Path(env) if env else REPO_ROOT / "hil" / "vm"
     if not (d / "run-in-guest.sh").is_file():
         raise VmError(f"no run-in-guest.sh in {d}: run from a source checkout or set TWMR_VM_DIR")
     return d

@@ -29,10 +29,11 @@ import cantools
 from cantools.database.can import Database, Message
 
 from twmr.errors import ProtocolError
+from twmr.files import REPO_ROOT
 from twmr.wire import e2e as e2e
 
 #: The single contract: firmware/can/twmr.dbc in the repository.
-DBC_PATH = Path(__file__).resolve().parents[3] / "firmware" / "can" / "twmr.dbc"
+DBC_PATH = REPO_ROOT / "firmware" / "can" / "twmr.dbc"
 
 # Frame identifiers (checked against the DBC on loading). Lower ID = higher
 # arbitration priority; docs/protocol.md explains the order.
