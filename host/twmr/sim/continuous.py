@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from twmr.control.design import DisturbanceBounds, EtaBelowBoundWarning, OismcDesign, eta_lower_bound, smooth
 from twmr.control.designfile import DesignFile
@@ -329,6 +328,8 @@ def simulate(
     fallen.terminal = True  # type: ignore[attr-defined]
     # The relay law is stiff near s = 0 (gain eta/delta); cap the step so the
     # sliding variable is resolved instead of stepped over.
+    from scipy.integrate import solve_ivp  # here: the HIL path imports this module for SimResult only
+
     try:
         sol = solve_ivp(
             rhs, (0.0, scen.duration_s), y0, t_eval=t_eval, rtol=rtol, atol=atol, events=fallen, max_step=0.02
