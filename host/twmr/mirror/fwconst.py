@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import re
 from functools import cache
-from pathlib import Path
 
-CORE_DIR = Path(__file__).resolve().parents[3] / "firmware" / "core"
+from twmr.files import REPO_ROOT
+
+CORE_DIR = REPO_ROOT / "firmware" / "core"
 HEADERS = ("mode.h", "fw.h", "proto.h")
 _DEFINE_RE = re.compile(r"^#define\s+(\w+)\s+\(\s*(-?(?:0[xX][0-9A-Fa-f]+|\d+))[uU]?\s*\)", re.MULTILINE)
 _ENUM_RE = re.compile(r"typedef\s+enum\s*\{(?P<body>[^}]*)\}\s*(?P<name>\w+)\s*;", re.DOTALL)
@@ -57,26 +58,22 @@ def _define(name: str) -> int:
 SOURCES = {
     "WATCHDOG_PERIODS": "MODE_WATCHDOG_PERIODS",
     "TILT_LIMIT_RAW": "MODE_TILT_LIMIT_RAW",
-    "HEARTBEAT_TICKS": "FW_HEARTBEAT_TICKS",
     "UNSOLICITED": "FW_UNSOLICITED",
     "S_WIRE_FRAC": "FW_S_WIRE_FRAC",
     "S_WIRE_MAX": "FW_S_MAX",
     "CLOCK_MAX_ADVANCE": "PROTO_CLOCK_MAX_ADVANCE",
     "SET_COMPLETE_MASK": "PROTO_SET_COMPLETE",
     "ODRIVE_ENC_STALE_TICKS": "FW_ODRIVE_ENC_STALE_TICKS",
-    "ODRIVE_HEARTBEAT_STALE_TICKS": "FW_ODRIVE_HEARTBEAT_STALE_TICKS",
     "SIGNAL_MAX_AGE": "PROTO_SIGNAL_MAX_AGE",
 }
 WATCHDOG_PERIODS = _define("MODE_WATCHDOG_PERIODS")
 TILT_LIMIT_RAW = _define("MODE_TILT_LIMIT_RAW")
-HEARTBEAT_TICKS = _define("FW_HEARTBEAT_TICKS")
 UNSOLICITED = _define("FW_UNSOLICITED")
 S_WIRE_FRAC = _define("FW_S_WIRE_FRAC")
 S_WIRE_MAX = _define("FW_S_MAX")
 CLOCK_MAX_ADVANCE = _define("PROTO_CLOCK_MAX_ADVANCE")
 SET_COMPLETE_MASK = _define("PROTO_SET_COMPLETE")
 ODRIVE_ENC_STALE_TICKS = _define("FW_ODRIVE_ENC_STALE_TICKS")
-ODRIVE_HEARTBEAT_STALE_TICKS = _define("FW_ODRIVE_HEARTBEAT_STALE_TICKS")
 SIGNAL_MAX_AGE = _define("PROTO_SIGNAL_MAX_AGE")
 #: Rejection classes in the order of ``proto_reject_t`` (and of the FwRejects frame): wrong_id, ...
 REJECT_CLASSES = tuple(
