@@ -51,6 +51,7 @@ from twmr.hil.recording import (
     _FrameRec,
     _StepRec,
     all_schemas,
+    can_topic,
 )
 from twmr.wire import protocol as proto_mod
 
@@ -123,7 +124,7 @@ class LiveView(Sink):
         # A frame's own topics: the raw one and its decoded signals (the Decoder's names); the _always IDs
         # also feed the mode and event topics, so they are decoded whoever listens.
         self._frame_topics = {
-            m.frame_id: [self.channels[TOPIC_FRAMES], *([self.channels[f"/can/{n}"]] if f"/can/{n}" in self.channels
+            m.frame_id: [self.channels[TOPIC_FRAMES], *([self.channels[can_topic(n)]] if can_topic(n) in self.channels
                                                         else [])]
             for n, m in codec.messages.items()
         }  # fmt: skip

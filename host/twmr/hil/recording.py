@@ -62,6 +62,13 @@ from twmr.wire.transport import FrameLog
 
 #: Topic names (one truth: the layout, the live view and the readers use these).
 TOPIC_FRAMES = "/can/frames"
+
+
+def can_topic(message: str) -> str:
+    """The topic of a DBC message's decoded signals, ``/can/<Message>``."""
+    return f"/can/{message}"
+
+
 TOPIC_STATE = "/hil/state"
 TOPIC_REFERENCE = "/hil/reference"
 TOPIC_TORQUE = "/hil/torque"
@@ -201,7 +208,7 @@ def message_schemas(codec: proto_mod.TwmrProtocol) -> dict[str, dict[str, Any]]:
         for sig in msg.signals:
             unit = f" ({sig.unit})" if sig.unit else ""
             props[sig.name] = _num(f"{sig.comment or sig.name}{unit}")
-        out[f"/can/{name}"] = _obj(f"twmr.can.{name}", f"DBC message {name} (0x{msg.frame_id:03X}), decoded", props)
+        out[can_topic(name)] = _obj(f"twmr.can.{name}", f"DBC message {name} (0x{msg.frame_id:03X}), decoded", props)
     return out
 
 
@@ -267,7 +274,7 @@ class Decoder:
             sig: dict[str, Any] = dict(self.db.decode_message(fid, data, decode_choices=False))  # type: ignore[arg-type]
         except Exception as exc:  # cantools raises several types on a short or malformed frame
             return [*out, (TOPIC_EVENTS, self._log(t_s, "undecodable", f"{name} {data.hex()}: {exc}"))]
-        out.append((f"/can/{name}", {"bus_time": bt, **{k: float(v) for k, v in sig.items()}}))
+        out.append((can_topic(name), {"bus_time": bt, **{k: float(v) for k, v in sig.items()}}))
         if name == "FwStatus":
             mode, fault = int(sig["Mode"]), int(sig["FaultCode"])
             out.append((TOPIC_MODE, self._mode(t_s, mode, fault, "firmware")))
