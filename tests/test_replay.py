@@ -121,12 +121,13 @@ def test_another_design_is_one_line_not_a_flood_of_mismatches(logs: dict[str, Pa
         replay(bare, design=other)
 
 
-def test_a_run_that_could_not_open_its_bus_leaves_no_log(tmp_path: Path) -> None:
+def test_a_run_that_could_not_open_its_bus_leaves_no_log(tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
     log, mcap = tmp_path / "never.log", tmp_path / "never.mcap"
     with pytest.raises(HilError, match="cannot open"):
         run_hil(SCEN, interface="socketcan", channel="no-such-can0", firmware=None, log_path=log, duration_s=0.1,
-                record_path=mcap)  # fmt: skip
+                record_path=mcap, live_port=0)  # fmt: skip
     assert not log.exists() and not sidecar_path(log).exists() and not mcap.exists()
+    assert "ws://" not in capfd.readouterr().err  # no live link for a view that would never stream
 
 
 def test_a_faulted_log_replays_with_the_live_result(tmp_path: Path) -> None:

@@ -1087,23 +1087,25 @@ def run_hil(
         firsts = [it.start_s for it in spec.items if it.kind != "restart" and watched & set(it.targets)]
         firsts += [t for t, _ in spec.restarts]
         report.first_fault_t_s = min(firsts) if firsts else None
+    log = FrameLog(channel)
+    # The bus first: a run that cannot open it raises before anything is written or served (no frame
+    # log, no recording, no live link printed for a view that will never stream).
+    bus = open_transport(interface, channel, log, fast=fast)
     rec = None
     if record_path is not None or live_port is not None:
         from twmr.hil.liveview import open_recorder  # only recorded runs pay for mcap and foxglove-sdk
 
-        rec = open_recorder(record_path, live_port, live_host, scenario=scen.name, plant=pl.name, mode=mode,
-                            design_sha256=df.sha256(), ts_s=df.ts_s, faults=str(spec) if spec is not None else None,
-                            seed=seed, interface=interface, channel=channel,
-                            firmware=fw.name if fw is not None else "external")  # fmt: skip
+        try:
+            rec = open_recorder(record_path, live_port, live_host, scenario=scen.name, plant=pl.name, mode=mode,
+                                design_sha256=df.sha256(), ts_s=df.ts_s,
+                                faults=str(spec) if spec is not None else None, seed=seed, interface=interface,
+                                channel=channel, firmware=fw.name if fw is not None else "external")  # fmt: skip
+        except BaseException:
+            bus.close()
+            raise
         if rec is not None:
             on_step = _recording_hook(rec, fx, on_step)
-    log = FrameLog(channel) if rec is None else rec.frame_log(channel)
-    try:
-        bus = open_transport(interface, channel, log, fast=fast)  # raises before anything is written
-    except BaseException:
-        if rec is not None:
-            rec.discard()  # like the frame log: a run that could not open its bus leaves no recording
-        raise
+            log = bus.log = rec.frame_log(channel)  # the recorder's log from the first frame on
     hl: HilLoop | None = None
     try:
         if spec is not None:

@@ -487,11 +487,6 @@ class Recorder:
             out.append((t if self.sim_time else None, bus, fid, data, is_rx))
         return out
 
-    def discard(self) -> None:
-        """End a run that never started (its bus did not open): stop the sinks, write no file."""
-        self.path = None
-        self.close()
-
     def close(self, error: BaseException | None = None, result: Mapping[str, object] | None = None) -> None:
         """End the run: an ``error`` that ended it becomes a FATAL event; write the MCAP; stop the sinks."""
         if self.closed:
