@@ -1,0 +1,111 @@
+"""What the mutation run of twmr.mirror.fwmodel found without a test in its map: the port's own clock
+(``on_tick``), the SimClock timeout (``on_clock_lost``), a failed transmission (``on_tx_failed``), and the
+counters a host adopts from a firmware it did not boot (``adopt_counter``, ``repredict_torque``).
+
+The first two are compared frame by frame with the compiled core in-process; the C has no in-process
+entry for a failed transmission, so that one states fw.c's rule (latch TX_FAILED from any mode, once)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from twmr.control.designfile import load_design
+from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
+from twmr.mirror.fwconst import UNSOLICITED, WATCHDOG_PERIODS
+from twmr.mirror.fwmodel import FirmwareModel
+from twmr.target import inproc as inproc
+from twmr.wire import protocol as protocol
+
+CODEC = protocol.protocol()
+
+
+@pytest.fixture(scope="module")
+def fx() -> FixedPointDesign:
+    return fixed_point_design(load_design())
+
+
+@pytest.fixture(scope="module")
+def library() -> Path:
+    return inproc.build()
+
+
+def _pair(library: Path, fx: FixedPointDesign) -> tuple[inproc.InProcessFirmware, FirmwareModel]:
+    fw = inproc.InProcessFirmware(library, clock_can=False)
+    model = FirmwareModel(fx, clock_can=False)
+    assert fw.start() == model.on_boot()
+    return fw, model
+
+
+def _command(fw: inproc.InProcessFirmware, model: FirmwareModel, counter: int, request: int) -> None:
+    data = CODEC.encode_command(counter, request)
+    assert fw.send(protocol.HOST_COMMAND_ID, data) == model.on_frame(protocol.HOST_COMMAND_ID, data)
+
+
+def test_the_ports_own_clock_runs_the_watchdog_like_the_core(library: Path, fx: FixedPointDesign) -> None:
+    fw, model = _pair(library, fx)
+    raws = inproc.trajectory(12)
+    _command(fw, model, 0, int(protocol.ModeRequest.ENABLE))
+    latched = False
+    for k, raw in enumerate(raws[:6]):  # sets and ticks in lockstep: no watchdog
+        for fid, data in zip(protocol.SENSOR_IDS, CODEC.encode_input(k % 15, raw), strict=True):
+            assert fw.send(fid, data) == model.on_frame(fid, data), k
+        assert fw.tick() == model.on_tick(), k
+    assert model.mode == protocol.Mode.RUN
+    for k in range(WATCHDOG_PERIODS + 2):  # then ticks alone: the watchdog latches after its periods
+        sent = model.on_tick()
+        assert fw.tick() == sent, k
+        latched = latched or any(fid == protocol.TORQUE_COMMAND_ID for fid, _ in sent)
+    assert model.mode == protocol.Mode.FAULT and model.fault == protocol.Fault.WATCHDOG
+    assert latched  # the latch sent a zero torque
+    assert fw.summary()["mode"] == int(model.mode)
+
+
+def test_the_simclock_timeout_latches_in_run_only_like_the_core(library: Path, fx: FixedPointDesign) -> None:
+    fw, model = _pair(library, fx)
+    assert fw.clock_lost() == model.on_clock_lost() == []  # IDLE: nothing happens
+    assert model.mode == protocol.Mode.IDLE
+    _command(fw, model, 0, int(protocol.ModeRequest.ENABLE))
+    sent = model.on_clock_lost()
+    assert fw.clock_lost() == sent
+    assert model.mode == protocol.Mode.FAULT and model.fault == protocol.Fault.CLOCK_LOST
+    torque = [CODEC.decode_torque(d) for fid, d in sent if fid == protocol.TORQUE_COMMAND_ID]
+    assert len(torque) == 1 and torque[0].torque_left_raw == torque[0].torque_right_raw == 0
+    assert any(fid == protocol.FW_STATUS_ID for fid, _ in sent)
+    assert fw.clock_lost() == model.on_clock_lost() == []  # latched once
+
+
+@pytest.mark.parametrize("enable", [False, True])
+def test_a_failed_transmission_latches_from_any_mode_once(fx: FixedPointDesign, enable: bool) -> None:
+    model = FirmwareModel(fx)
+    model.on_boot()
+    if enable:
+        model.on_frame(protocol.HOST_COMMAND_ID, CODEC.encode_command(0, int(protocol.ModeRequest.ENABLE)))
+    sent = model.on_tx_failed()
+    assert model.mode == protocol.Mode.FAULT and model.fault == protocol.Fault.TX_FAILED
+    ids = [fid for fid, _ in sent]
+    assert ids == [protocol.TORQUE_COMMAND_ID, protocol.FW_STATUS_ID]
+    t = CODEC.decode_torque(sent[0][1])
+    assert (t.torque_left_raw, t.torque_right_raw, t.sensor_counter) == (0, 0, UNSOLICITED)
+    assert model.on_tx_failed() == []
+
+
+def test_adopted_counters_continue_the_firmwares_sequence(fx: FixedPointDesign) -> None:
+    model = FirmwareModel(fx)
+    with pytest.raises(ValueError, match="no TorqueCommand predicted yet"):
+        model.repredict_torque(3)
+    model.adopt_counter(protocol.FW_STATUS_ID, 14)  # the firmware's last FwStatus had counter 14
+    model.adopt_counter(protocol.TORQUE_COMMAND_ID, 6)
+    sent = dict(model.on_frame(protocol.HOST_COMMAND_ID, CODEC.encode_command(0, int(protocol.ModeRequest.ENABLE))))
+    assert sent[protocol.FW_STATUS_ID][1] & 0xF == 0  # 14 + 1 wraps past 14 (15 is not an alive counter)
+    sent = dict(model.on_tx_failed())
+    first = sent[protocol.TORQUE_COMMAND_ID]
+    assert first[1] & 0xF == 7
+    again = model.repredict_torque(9)  # the same torque, as if the firmware had sent it with counter 9
+    assert again[1] & 0xF == 9 and again[2:] == first[2:]
+    assert CODEC.decode_torque(again).torque_left_raw == 0
+    model.on_frame(protocol.HOST_COMMAND_ID, CODEC.encode_command(1, int(protocol.ModeRequest.CLEAR_FAULT)))
+    sent = dict(model.on_frame(protocol.HOST_COMMAND_ID, CODEC.encode_command(2, int(protocol.ModeRequest.DISABLE))))
+    sent = dict(model.on_tx_failed())
+    assert sent[protocol.TORQUE_COMMAND_ID][1] & 0xF == 10  # after repredict_torque(9)
