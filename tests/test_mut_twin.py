@@ -10,7 +10,14 @@ import pytest
 
 from twmr.control.designfile import load_design
 from twmr.fixedpoint.formats import OismcConfig, fixed_point_design
-from twmr.mirror.twin import step_batch, step_vectors
+from twmr.mirror.twin import (
+    OISMC_SMOOTHING_RELAY,
+    OISMC_SMOOTHING_SATURATION,
+    OISMC_SMOOTHING_SIGN,
+    RESULT_WORDS,
+    step_batch,
+    step_vectors,
+)
 from twmr.target import verify as verify
 
 
@@ -64,3 +71,25 @@ def test_the_batch_twin_computes_in_int64_whatever_integer_dtype_it_is_given(cfg
     np.testing.assert_array_equal(step_batch(cfg, narrow), step_batch(cfg, narrow.astype(np.int64)))
     np.testing.assert_array_equal(step_batch(cfg, vec.tolist()), want)
     assert step_batch(cfg, narrow).dtype == np.int64
+
+
+def _identity_surface(cfg: OismcConfig, smoothing: int) -> OismcConfig:
+    """s = s_old exactly (no e, no p, shift 0): the relay then sees any s the test picks."""
+    return dataclasses.replace(cfg, smoothing=smoothing, s_e=((0,) * 6, (0,) * 6), s_s=(1, 1), s_p=(0, 0), s_shift=0)
+
+
+@pytest.mark.parametrize(
+    "smoothing", [OISMC_SMOOTHING_RELAY, OISMC_SMOOTHING_SATURATION, OISMC_SMOOTHING_SIGN], ids=["relay", "sat", "sign"]
+)
+def test_every_smoothing_agrees_with_the_scalar_twin_down_to_a_unit_divisor(cfg: OismcConfig, smoothing: int) -> None:
+    # The design uses the relay; the saturation and sign laws and a divisor of 1 (sign law, |s| = 1) are
+    # reached only with a surface the test controls.
+    small = [-(2**20), -70000, -3, -2, -1, 0, 1, 2, 3, 5, 70000, 2**20]
+    rows = [[0] * 9 + [1, s0, s1, 0, 0, 0] for s0 in small for s1 in small]
+    vec = np.concatenate([np.array(rows, dtype=np.int64), _vectors(cfg)])
+    ident = _identity_surface(cfg, smoothing)
+    _agree(ident, vec)
+    _agree(dataclasses.replace(cfg, smoothing=smoothing), _vectors(cfg))
+    if smoothing == OISMC_SMOOTHING_SIGN:
+        den_col = list(RESULT_WORDS).index("den")
+        assert 1 in step_batch(ident, vec)[:, den_col]  # the unit divisor was reached
