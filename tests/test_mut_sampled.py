@@ -14,8 +14,8 @@ from scipy.linalg import expm
 
 from twmr.control.discrete import discrete_design
 from twmr.errors import ParameterError, SimulationDiverged
-from twmr.sim.disturbances import Disturbance, Disturbances, Setpoints
-from twmr.sim.plant import Params, plant, variation_ratio
+from twmr.sim.disturbances import Disturbance, Disturbances, MatchedSinusoid, Setpoints
+from twmr.sim.plant import FloatArray, Params, plant, variation_ratio
 from twmr.sim.sampled import FloatRawController, SampledLoop, SampledResult, iae, simulate_sampled
 from twmr.sim.scenarios import Scenario
 from twmr.sim.sensors import RawInput
@@ -170,3 +170,73 @@ def test_the_float_controller_restarts_on_reset() -> None:
     ctrl(SampledLoop(LINEAR, _scen((0.1, 0.0, 0.0, 0.0, 0.0, 0.0)), TS).sample())
     ctrl.reset()
     np.testing.assert_array_equal(ctrl(raw), first)
+
+
+@dataclass(frozen=True)
+class _ConstantUnmatched(Disturbance):
+    """A constant f_u alone (no matched part): the exact response is an expm."""
+
+    f: tuple[float, float, float] = (0.1, -0.2, 0.05)
+
+    def unmatched(self, t: float) -> FloatArray:
+        return np.array(self.f)
+
+    def unmatched3(self, t: float) -> tuple[float, float, float]:
+        return self.f
+
+    def describe(self) -> str:
+        return "constant f_u (test)"
+
+
+def _with(*parts: Disturbance) -> Scenario:
+    return dataclasses.replace(_scen(), disturbances=Disturbances(parts=parts))
+
+
+def test_a_matched_disturbance_alone_acts_as_the_same_torque() -> None:
+    xi = MatchedSinusoid(amp_left=0.3, amp_right=-0.2, omega_rps=0.0, phase_left=math.pi / 2, phase_right=math.pi / 2)
+    assert xi.matched2(0.37) == (0.3, -0.2)
+    disturbed = SampledLoop(LINEAR, _with(xi), TS)
+    torqued = SampledLoop(LINEAR, _scen(), TS)
+    for _ in range(3):
+        disturbed.apply(0.0, 0.0)
+        torqued.apply(0.3, -0.2)
+    assert disturbed.x == torqued.x
+
+
+def test_an_unmatched_disturbance_alone_acts_on_its_rows_and_no_torque_is_added() -> None:
+    dist = _ConstantUnmatched()
+    loop = SampledLoop(LINEAR, _with(dist), TS)
+    loop.apply(0.0, 0.0)
+    m = np.zeros((7, 7))
+    m[:6, :6] = LINEAR.a
+    m[[1, 3, 5], 6] = dist.f
+    want = (expm(m * TS) @ np.array([*X0, 1.0]))[:6]
+    np.testing.assert_allclose(loop.x, want, rtol=0, atol=1e-11)
+
+
+def test_three_pieces_within_a_sample_each_act_until_the_next() -> None:
+    whole = SampledLoop(NONLINEAR, _scen(), TS)
+    whole.apply(0.3, -0.2)
+    parts = SampledLoop(NONLINEAR, _scen(), TS)
+    parts.apply_segments([(0.0, 0.3, -0.2), (0.001, 0.3, -0.2), (0.003, 0.3, -0.2)])
+    np.testing.assert_allclose(parts.x, whole.x, rtol=1e-12, atol=1e-14)
+
+
+def test_a_piece_of_one_picosecond_is_dropped() -> None:
+    # Offsets that differ by rounding only (1e-12 s) hold no torque of their own, however large.
+    big = SampledLoop(LINEAR, _scen(), TS)
+    big.apply_segments([(0.0, 1e6, -1e6), (1e-12, 0.3, -0.2)])
+    small = SampledLoop(LINEAR, _scen(), TS)
+    small.apply_segments([(0.0, 0.0, 0.0), (1e-12, 0.3, -0.2)])
+    assert big.x == small.x
+
+
+def test_the_raw_input_carries_the_setpoint_in_force_at_the_sample() -> None:
+    sp = Setpoints(((0.02, 0.4, -0.3),))
+    loop = SampledLoop(LINEAR, _scen(setpoints=sp), TS)
+    before = loop.sample()
+    for _ in range(4):
+        loop.apply(0.0, 0.0)
+    after = loop.sample()
+    assert (before.position_ref_raw, before.heading_ref_raw) == (0, 0)
+    assert after.position_ref_raw > 0 > after.heading_ref_raw
