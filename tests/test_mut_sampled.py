@@ -224,11 +224,13 @@ def test_three_pieces_within_a_sample_each_act_until_the_next() -> None:
 
 def test_a_piece_of_one_picosecond_is_dropped() -> None:
     # Offsets that differ by rounding only (1e-12 s) hold no torque of their own, however large.
-    big = SampledLoop(LINEAR, _scen(), TS)
-    big.apply_segments([(0.0, 1e6, -1e6), (1e-12, 0.3, -0.2)])
-    small = SampledLoop(LINEAR, _scen(), TS)
-    small.apply_segments([(0.0, 0.0, 0.0), (1e-12, 0.3, -0.2)])
-    assert big.x == small.x
+    # At the start (a piece of exactly 1e-12 s) and mid-sample (5e-13 s).
+    states = []
+    for first, mid in ((1e6, 0.0), (0.0, 1e6), (0.0, 0.0)):
+        loop = SampledLoop(LINEAR, _scen(), TS)
+        loop.apply_segments([(0.0, first, -first), (1e-12, 0.3, -0.2), (0.002, mid, mid), (0.002 + 5e-13, 0.1, 0.1)])
+        states.append(loop.x)
+    assert states[0] == states[1] == states[2]
 
 
 def test_the_raw_input_carries_the_setpoint_in_force_at_the_sample() -> None:
