@@ -71,6 +71,10 @@ def test_the_batch_twin_computes_in_int64_whatever_integer_dtype_it_is_given(cfg
     np.testing.assert_array_equal(step_batch(cfg, narrow), step_batch(cfg, narrow.astype(np.int64)))
     np.testing.assert_array_equal(step_batch(cfg, vec.tolist()), want)
     assert step_batch(cfg, narrow).dtype == np.int64
+    as_float = vec.astype(np.float64)  # integer-valued records read back as floats (np.loadtxt): exact below 2^53
+    np.testing.assert_array_equal(step_batch(cfg, as_float), want)
+    some = vec[::50]
+    np.testing.assert_array_equal(step_vectors(cfg, some.astype(np.float64)), step_vectors(cfg, some))
 
 
 def _identity_surface(cfg: OismcConfig, smoothing: int) -> OismcConfig:
