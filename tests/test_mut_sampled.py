@@ -15,7 +15,7 @@ from scipy.linalg import expm
 from twmr.control.discrete import discrete_design
 from twmr.errors import ParameterError, SimulationDiverged
 from twmr.sim.disturbances import Disturbance, Disturbances, MatchedSinusoid, Setpoints
-from twmr.sim.plant import FloatArray, Params, plant, variation_ratio
+from twmr.sim.plant import FloatArray, Params, Plant, plant, variation_ratio
 from twmr.sim.sampled import FloatRawController, SampledLoop, SampledResult, iae, simulate_sampled
 from twmr.sim.scenarios import Scenario
 from twmr.sim.sensors import RawInput
@@ -242,3 +242,18 @@ def test_the_raw_input_carries_the_setpoint_in_force_at_the_sample() -> None:
     after = loop.sample()
     assert (before.position_ref_raw, before.heading_ref_raw) == (0, 0)
     assert after.position_ref_raw > 0 > after.heading_ref_raw
+
+
+def test_every_rk4_stage_uses_every_state_of_a_full_linear_plant() -> None:
+    # The presets' right-hand sides ignore position and yaw (no column of A for them), so a stage that
+    # propagated those two wrongly would not show there; a linear plant with a full A shows every stage.
+    rng = np.random.default_rng(5)
+    a = rng.normal(0.0, 3.0, (6, 6))
+    custom = Plant("full-a", "linear, every entry of A non-zero (test)", False, LINEAR.params, a, LINEAR.b)
+    loop = SampledLoop(custom, _scen(), TS)
+    u = np.array([0.4, -0.1])
+    loop.apply(float(u[0]), float(u[1]))
+    m = np.zeros((8, 8))
+    m[:6, :6], m[:6, 6:] = a, LINEAR.b
+    want = (expm(m * TS) @ np.concatenate([X0, u]))[:6]
+    np.testing.assert_allclose(loop.x, want, rtol=0, atol=1e-11)
