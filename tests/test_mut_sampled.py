@@ -16,7 +16,7 @@ from twmr.control.discrete import discrete_design
 from twmr.errors import ParameterError, SimulationDiverged
 from twmr.sim.disturbances import Disturbance, Disturbances, MatchedSinusoid, Setpoints
 from twmr.sim.plant import FloatArray, Params, Plant, plant, variation_ratio
-from twmr.sim.sampled import FloatRawController, SampledLoop, SampledResult, iae, simulate_sampled
+from twmr.sim.sampled import MAX_SUBSTEP_S, FloatRawController, SampledLoop, SampledResult, iae, simulate_sampled
 from twmr.sim.scenarios import Scenario
 from twmr.sim.sensors import RawInput
 
@@ -160,6 +160,10 @@ def test_substeps_longer_than_1_ms_are_refused_and_exactly_1_ms_is_not() -> None
         SampledLoop(LINEAR, _scen(), TS, substeps=0)
     assert SampledLoop(LINEAR, _scen(), TS, substeps=5)._stepper.substeps == 5
     assert SampledLoop(LINEAR, _scen(), 0.002, substeps=2)._stepper.h == pytest.approx(0.001)
+    assert SampledLoop(LINEAR, _scen(), 0.001, substeps=1)._stepper.substeps == 1
+    assert SampledLoop(LINEAR, _scen(), 0.001)._stepper.substeps == 1  # the default at Ts = 1 ms
+    # A rounding's worth over (1 ps) is still one substep of 1 ms.
+    assert SampledLoop(LINEAR, _scen(), MAX_SUBSTEP_S + 1e-12, substeps=1)._stepper.substeps == 1
 
 
 def test_the_float_controller_restarts_on_reset() -> None:
