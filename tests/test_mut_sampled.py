@@ -261,3 +261,16 @@ def test_every_rk4_stage_uses_every_state_of_a_full_linear_plant() -> None:
     m[:6, :6], m[:6, 6:] = a, LINEAR.b
     want = (expm(m * TS) @ np.concatenate([X0, u]))[:6]
     np.testing.assert_allclose(loop.x, want, rtol=0, atol=1e-11)
+
+
+def test_a_tilt_of_exactly_pi_over_2_is_a_fall() -> None:
+    frozen = Plant("still", "linear, A = B = 0: the state stays put (test)", False, LINEAR.params,
+                   np.zeros((6, 6)), np.zeros((6, 2)))  # fmt: skip
+    for tilt, falls in ((math.pi / 2, True), (-math.pi / 2, True), (math.nextafter(math.pi / 2, 0.0), False)):
+        loop = SampledLoop(frozen, _scen((tilt, 0.0, 0.0, 0.0, 0.0, 0.0)), TS)
+        if falls:
+            with pytest.raises(SimulationDiverged, match=r"fell \(\|tilt\| > pi/2\) at t = 0\.005 s"):
+                loop.apply(0.0, 0.0)
+        else:
+            loop.apply(0.0, 0.0)
+            assert loop.x[0] == tilt
