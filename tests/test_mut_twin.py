@@ -15,9 +15,12 @@ from twmr.mirror.twin import (
     OISMC_SMOOTHING_SATURATION,
     OISMC_SMOOTHING_SIGN,
     RESULT_WORDS,
+    STATE_WORDS,
+    TwinController,
     step_batch,
     step_vectors,
 )
+from twmr.sim.sensors import RawInput
 from twmr.target import verify as verify
 
 
@@ -97,3 +100,15 @@ def test_every_smoothing_agrees_with_the_scalar_twin_down_to_a_unit_divisor(cfg:
     if smoothing == OISMC_SMOOTHING_SIGN:
         den_col = list(RESULT_WORDS).index("den")
         assert 1 in step_batch(ident, vec)[:, den_col]  # the unit divisor was reached
+
+
+def test_the_controller_takes_a_design_or_its_config_and_records_only_when_asked() -> None:
+    fx = fixed_point_design(load_design())
+    raw = RawInput(900, -300, 40, 1200, 1100, -50, -60, 0, 0)
+    by_design, by_config = TwinController(fx), TwinController(fx.config)
+    for _ in range(3):
+        assert by_design(raw) == by_config(raw)
+    assert by_design.trace == [] and by_design.outputs == []  # record=False keeps nothing
+    rec = TwinController(fx, record=True)
+    rec(raw)
+    assert rec.trace == [([0] * len(STATE_WORDS), raw)] and len(rec.outputs) == 1
