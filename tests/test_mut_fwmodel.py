@@ -93,7 +93,7 @@ def test_a_failed_transmission_latches_from_any_mode_once(fx: FixedPointDesign, 
 
 def test_adopted_counters_continue_the_firmwares_sequence(fx: FixedPointDesign) -> None:
     model = FirmwareModel(fx)
-    with pytest.raises(ValueError, match="no TorqueCommand predicted yet"):
+    with pytest.raises(ValueError, match=r"^no TorqueCommand predicted yet$"):
         model.repredict_torque(3)
     model.adopt_counter(protocol.FW_STATUS_ID, 14)  # the firmware's last FwStatus had counter 14
     model.adopt_counter(protocol.TORQUE_COMMAND_ID, 6)
@@ -109,3 +109,22 @@ def test_adopted_counters_continue_the_firmwares_sequence(fx: FixedPointDesign) 
     sent = dict(model.on_frame(protocol.HOST_COMMAND_ID, CODEC.encode_command(2, int(protocol.ModeRequest.DISABLE))))
     sent = dict(model.on_tx_failed())
     assert sent[protocol.TORQUE_COMMAND_ID][1] & 0xF == 10  # after repredict_torque(9)
+
+
+def test_on_the_odrive_profile_run_needs_a_heartbeat_first() -> None:
+    # fw_init starts both axes' heartbeat ages stale: ENABLE without a heartbeat latches NODE_STALE at the
+    # first period, even with fresh encoder estimates.
+    from twmr.wire import odrive
+
+    fx = fixed_point_design(load_design(Path(__file__).resolve().parents[1] / "design" / "odrive.toml"))
+    model = FirmwareModel(fx)
+    model.on_boot()
+    bus = fx.design.bus
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(0, 0))
+    model.on_frame(protocol.HOST_COMMAND_ID, CODEC.encode_command(0, int(protocol.ModeRequest.ENABLE)))
+    assert model.mode == protocol.Mode.RUN
+    for node in (bus.left_node_id, bus.right_node_id):
+        est = odrive.encode_encoder_estimates(odrive.f32_bits(0.0), odrive.f32_bits(0.0))
+        model.on_frame(odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES), est)
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(1, 1))
+    assert model.mode == protocol.Mode.FAULT and model.fault == protocol.Fault.NODE_STALE
