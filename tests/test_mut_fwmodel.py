@@ -16,6 +16,7 @@ from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
 from twmr.mirror.fwconst import UNSOLICITED, WATCHDOG_PERIODS
 from twmr.mirror.fwmodel import FirmwareModel
 from twmr.target import inproc as inproc
+from twmr.wire import e2e as e2e
 from twmr.wire import protocol as protocol
 
 CODEC = protocol.protocol()
@@ -128,3 +129,29 @@ def test_on_the_odrive_profile_run_needs_a_heartbeat_first() -> None:
         model.on_frame(odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES), est)
     model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(1, 1))
     assert model.mode == protocol.Mode.FAULT and model.fault == protocol.Fault.NODE_STALE
+
+
+def test_a_set_is_not_completed_from_a_message_never_received_or_out_of_range(
+    library: Path, fx: FixedPointDesign
+) -> None:
+    fw, model = _pair(library, fx)
+    raws = inproc.trajectory(4)
+    frames = [dict(zip(protocol.SENSOR_IDS, CODEC.encode_input(k, raw), strict=True)) for k, raw in enumerate(raws)]
+
+    def send(fid: int, data: bytes) -> None:
+        assert fw.send(fid, data) == model.on_frame(fid, data), hex(fid)
+
+    _command(fw, model, 0, int(protocol.ModeRequest.ENABLE))
+    send(protocol.WHEEL_LEFT_ID, frames[1][protocol.WHEEL_LEFT_ID])
+    send(protocol.WHEEL_RIGHT_ID, frames[1][protocol.WHEEL_RIGHT_ID])  # no Imu since boot: nothing to reuse
+    assert model.steps_done == 0
+    for fid in protocol.SENSOR_IDS:
+        send(fid, frames[2][fid])
+    assert model.steps_done == 1
+    imu = bytearray(frames[3][protocol.IMU_ID])
+    imu[2:4] = (-0x8000).to_bytes(2, "little", signed=True)  # pitch at the reserved INT16_MIN: out of range
+    imu[0] = e2e.crc8_frame(e2e.data_id_seed(CODEC.data_ids[protocol.frame_name(protocol.IMU_ID)]), bytes(imu))
+    send(protocol.IMU_ID, bytes(imu))
+    send(protocol.WHEEL_LEFT_ID, frames[3][protocol.WHEEL_LEFT_ID])
+    send(protocol.WHEEL_RIGHT_ID, frames[3][protocol.WHEEL_RIGHT_ID])  # the set had a bad Imu: no step
+    assert model.steps_done == 1 and model.rejects[5] == 1
