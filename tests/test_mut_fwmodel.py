@@ -155,3 +155,28 @@ def test_a_set_is_not_completed_from_a_message_never_received_or_out_of_range(
     send(protocol.WHEEL_LEFT_ID, frames[3][protocol.WHEEL_LEFT_ID])
     send(protocol.WHEEL_RIGHT_ID, frames[3][protocol.WHEEL_RIGHT_ID])  # the set had a bad Imu: no step
     assert model.steps_done == 1 and model.rejects[5] == 1
+
+
+def test_on_the_odrive_profile_a_host_that_listens_to_some_ids_gets_exactly_those_frames() -> None:
+    from twmr.wire import imuframe, odrive
+
+    fx = fixed_point_design(load_design(Path(__file__).resolve().parents[1] / "design" / "odrive.toml"))
+    bus = fx.design.bus
+    torque_ids = {odrive.frame_id(n, odrive.SET_INPUT_TORQUE) for n in (bus.left_node_id, bus.right_node_id)}
+    want = frozenset({*torque_ids, odrive.frame_id(bus.left_node_id, odrive.SET_AXIS_STATE)})
+    full, part = FirmwareModel(fx), FirmwareModel(fx)
+    part.listening = want
+    frames = [(protocol.SIM_CLOCK_ID, CODEC.encode_clock(0, 0))]
+    for node in (bus.left_node_id, bus.right_node_id):
+        frames.append((odrive.frame_id(node, odrive.HEARTBEAT), odrive.encode_heartbeat(0, 8)))
+        est = odrive.encode_encoder_estimates(odrive.f32_bits(0.1), odrive.f32_bits(0.0))
+        frames.append((odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES), est))
+    frames.append((protocol.HOST_COMMAND_ID, CODEC.encode_command(0, int(protocol.ModeRequest.ENABLE))))
+    frames += [(imuframe.IMU_SAMPLE_ID, imuframe.encode(k, 40, -20, 8192)) for k in range(3)]
+    seen = set()
+    for fid, data in frames:
+        everything = full.on_frame(fid, data)
+        got = part.on_frame(fid, data)
+        assert got == [f for f in everything if f[0] in want], hex(fid)
+        seen |= {f[0] for f in got}
+    assert torque_ids <= seen
