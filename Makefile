@@ -29,11 +29,16 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $@
 
-firmware: setup-python
+firmware: setup-python build/canserver
 	$(MAKE) -C firmware
 	$(MAKE) -C firmware/ports/stm32f4
 	$(TWMR) hil case4-place --build-only   # the pole-placement variant case 4 runs
 	$(TWMR) hil case3-matched --design design/odrive.toml --build-only   # the ODrive bus profile (issue 12)
+
+## build/canserver: vcan0 of the guest served to a loop on the host (socketcand's raw mode; twmr.hil.remote)
+build/canserver: hil/vm/canserver.c
+	mkdir -p build
+	$(CC) -std=c11 -O2 -Wall -Wextra -Wconversion -Werror -o $@ $<
 
 ## hil: the main job — a lockstep HIL run of $(SCENARIO) over vcan (inside the guest kernel when needed)
 hil: setup firmware

@@ -123,7 +123,9 @@ def floor_loop(channel: str, exe: Path, ts_s: float, sent: list[tuple[int, bytes
 BENCH_FAULTS = "dup=0.01,corrupt=0.005"
 
 
-def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: str | None = None) -> dict[str, object]:
+def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: str | None = None,
+            bus_server: object | None = None) -> dict[str, object]:  # fmt: skip
+    """One row: a HIL run here (``bus_server``: the loop here, the bus and the firmware in a vcan guest)."""
     from twmr.control.designfile import load_design
     from twmr.hil.loop import firmware_for, run_hil, scenario_design
     from twmr.sim.scenarios import scenario as get
@@ -136,17 +138,19 @@ def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: 
             logs.append(loop.bus.log)  # type: ignore[attr-defined]
 
     res = run_hil(scenario, channel=channel, duration_s=duration_s, fast=fast, faults=faults, seed=1,
-                  on_fault="continue", on_step=keep_log)  # fmt: skip
+                  on_fault="continue", on_step=keep_log, bus_server=bus_server)  # type: ignore[arg-type]  # fmt: skip
     d = res.to_dict()
-    base = bare_loop(channel, 1000)
+    split = bus_server is not None
+    where = "here, bus + firmware in the guest" if split else "guest kernel (QEMU TCG)" if vm.in_guest() else "native"
+    base = None if split else bare_loop(channel, 1000)
     floor = None
-    if faults is None:
+    if faults is None and not split:
         sent = [(fid, data) for _t, fid, data, is_rx in logs[0].records if not is_rx]
         floor = floor_loop(channel, exe, res.ts_s, sent)
     return {
-        "where": "guest kernel (QEMU TCG)" if vm.in_guest() else "native",
+        "where": where,
         "load": os.getloadavg()[0],
-        "transport": "raw socketcan" if fast else "python-can",
+        "transport": "socketcand (canserver)" if split else "raw socketcan" if fast else "python-can",
         "faults": faults or "-",
         "scenario": scenario,
         "steps": d["steps"],
@@ -155,7 +159,7 @@ def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: 
         "mismatches": d["mismatches"],
         "per_step_us": d["per_step_us"],
         "bare_loop_steps_per_s": base,
-        "ratio_to_bare_loop": d["steps_per_s"] / base,  # type: ignore[operator]
+        "ratio_to_bare_loop": d["steps_per_s"] / base if base else None,  # type: ignore[operator]
         "floor_steps_per_s": floor,
         "ratio_to_floor": d["steps_per_s"] / floor if floor else None,  # type: ignore[operator]
     }
@@ -171,6 +175,8 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--channel", default="vcan0")
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--no-split", action="store_true",
+                    help="skip the split rows (the loop here, the bus and the firmware in the guest)")
     ap.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if vm.host_has_can() and vm.vcan_up(args.channel):
@@ -188,6 +194,14 @@ def main() -> int:
             print(r.stdout, r.stderr, file=sys.stderr)
             return 1
         results = json.loads((out / "r.json").read_text())
+        if not args.no_split:
+            # The split run (twmr hil --vm bus): the loop here at native speed, the bus and the firmware in
+            # the guest, reached through python-can's socketcand interface (twmr.hil.remote).
+            from twmr.hil.remote import BusGuest
+
+            with BusGuest.boot(progress=False) as guest:
+                results += [measure(args.scenario, args.duration, args.channel, False, faults, bus_server=guest)
+                            for faults in (None, BENCH_FAULTS)]  # fmt: skip
     if args.result_file is not None:
         args.result_file.write_text(json.dumps(results))
         return 0
@@ -200,12 +214,16 @@ def main() -> int:
             s = m["per_step_us"]
             print(f"| {m['where']} | {m['load']:.1f} | {m['transport']} | {m['faults']} | {m['scenario']} | "
                   f"{m['steps']} | {m['steps_per_s']:.0f} | {m['realtime_factor']:.2f} | "
-                  f"{m['bare_loop_steps_per_s']:.0f} | {m['ratio_to_bare_loop']:.2f} | "
+                  f"{_num(m['bare_loop_steps_per_s'], '.0f')} | {_num(m['ratio_to_bare_loop'], '.2f')} | "
                   f"{_num(m['floor_steps_per_s'], '.0f')} | {_num(m['ratio_to_floor'], '.2f')} | "
                   f"{s['sensors']:.0f} | {s['oracle']:.0f} | {s['bus']:.0f} | {s['plant']:.0f} | "
                   f"{m['mismatches']} |")  # fmt: skip
         clean, faulted = results[0]["steps_per_s"], results[1]["steps_per_s"]
         print(f"\nfaulted / clean (raw socketcan, same run): {faulted / clean:.2f}")  # type: ignore[operator]
+        split = [m for m in results if str(m["transport"]).startswith("socketcand")]
+        if len(split) == 2:
+            ratio = split[1]["steps_per_s"] / split[0]["steps_per_s"]  # type: ignore[operator]
+            print(f"faulted / clean (the loop here, bus + firmware in the guest, same run): {ratio:.2f}")
     else:
         print(json.dumps(results, indent=2))
     sys.stdout.flush()

@@ -256,6 +256,13 @@ CASES: list[Case] = [
     _c("hil", "case3-matched", "--live", "--live-host", "example.org"),
     _c("hil", "case3-matched", "--live", "--live-host", ""),
     _c("hil", "case3-matched", "--live-host", "0.0.0.0"),
+    # --vm bus (the loop here, the bus and the firmware in the guest): what it cannot do, before the boot
+    _c("hil", "case3-matched", "--vm", "bus", "--interface", "virtual"),
+    _c("hil", "case3-matched", "--vm", "bus", "--channel", "can0"),
+    _c("hil", "case3-matched", "--vm", "bus", "--no-firmware"),
+    _c("hil", "case3-matched", "--vm", "bus", "--mode", "realtime"),
+    _c("hil", "case3-matched", "--vm", "bus", "--design", str(REPO / "design" / "odrive.toml")),
+    _c("hil", "case3-matched", "--vm", "bus", "--faults", "restart@1s+10ms", "--no-firmware"),
     _c("hil", "case3-matched", "--sample", "missing.toml"),
     _c("hil", "case3-matched", "--sample", "{toml}"),  # found while reviewing: it booted the guest first
     _c("hil", "case3-matched", "--sample", "{file}"),
@@ -320,6 +327,8 @@ WORK_ENTRY_POINTS = (
     ("twmr.hil.campaign", "controller_delay_limit"),
     ("twmr.hil.guest", "run_command_in_guest"),
     ("twmr.hil.vm", "run_in_guest"),
+    ("twmr.hil.vm", "start_in_guest"),
+    ("twmr.hil.remote", "canserver"),
     ("twmr.hil.vm", "ensure_installed"),
     ("twmr.target.flash", "run_flash"),
     ("twmr.report.mcjob", "run_job"),

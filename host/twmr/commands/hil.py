@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -24,7 +25,8 @@ from twmr.errors import UsageError
 from twmr.hil import guest as guest
 from twmr.hil.liveview import ADVERTISE_ENV
 from twmr.hil.loop import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, scenario_design
-from twmr.hil.vm import GUEST_NET_ADDR, PortForward, _check_channel, check_listen, forward_port
+from twmr.hil.remote import BusGuest
+from twmr.hil.vm import GUEST_NET_ADDR, PortForward, _check_channel, check_listen, forward_port, in_guest
 from twmr.report.tables import COLUMNS, THESIS_TABLES
 from twmr.sim.continuous import warn_design_eta
 from twmr.sim.mcsample import load_sample
@@ -86,8 +88,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="lockstep wait per torque frame in s (default 1)")  # fmt: skip
     p.add_argument("--firmware", type=Path, default=DEFAULT_FIRMWARE, help="Linux firmware executable to start")
     p.add_argument("--no-firmware", action="store_true", help="do not start a firmware: a board is on the bus")
-    p.add_argument("--vm", choices=("auto", "always", "never"), default="auto",
-                   help="run inside the vcan guest kernel: auto = when this kernel has no CAN")  # fmt: skip
+    p.add_argument("--vm", choices=("auto", "always", "never", "bus"), default="auto",
+                   help="run inside the vcan guest kernel: auto = when this kernel has no CAN; bus = only the bus "
+                   "and the firmware in the guest (python-can's socketcand interface), the loop here at native "
+                   "speed (lockstep, twmr bus profile)")  # fmt: skip
     p.add_argument("--log", type=Path, help="frame log: .log (candump), .asc or .blf")
     p.add_argument("--csv", type=Path, help="CSV of plant states, torques, sliding variables")
     p.add_argument("--plot", type=Path, help="PNG of the responses, torques and sliding variables")
@@ -303,6 +307,9 @@ def run(args: argparse.Namespace) -> int:
     if args.build_only:
         print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
+    split = args.vm == "bus" and not in_guest()
+    if split:
+        _check_split(args, df.bus.profile)
     if _needs_vm(args):
         forward = None
         if args.live is not None:  # checked here, before the build and the boot: free, local, IPv4
@@ -325,7 +332,44 @@ def run(args: argparse.Namespace) -> int:
     if guest.progress_wanted():
         dur = f"{args.duration:g} s" if args.duration else f"{scenario(args.scenario).duration_s:g} s (the scenario's)"
         print(f"twmr: hil {args.scenario}: {dur} {args.mode} over {args.interface}:{args.channel}", file=sys.stderr)
-    res = run_hil(
+    with contextlib.ExitStack() as stack:
+        bus_server = stack.enter_context(BusGuest.boot()) if split else None
+        res = _run(args, bus_server)
+    report = _report(res)
+    if args.csv is not None:
+        with atomic_output(args.csv) as tmp:
+            res.sim.write_csv(tmp)
+    if args.plot is not None:
+        from twmr.report.figures import save_comparison
+
+        with atomic_output(args.plot) as tmp:
+            save_comparison([res.sim], tmp, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")
+    if args.result_file is not None:
+        args.result_file.write_text(json.dumps(report))
+        return _status_line(res, report)  # the host prints the report and the paths
+    written = [p for p in (args.log, args.csv, args.plot, args.fault_events, args.record) if p is not None]
+    _print_report(args, report, written)
+    return _status_line(res, report)
+
+
+
+def _check_split(args: argparse.Namespace, profile: str) -> None:
+    """``--vm bus``: what the split run can do, refused before any build or boot."""
+    if args.interface != "socketcan" or args.channel not in ("vcan0", "vcan1"):
+        raise UsageError("--vm bus serves the guest's vcan0 or vcan1: use --interface socketcan --channel vcan0")
+    if args.no_firmware:
+        raise UsageError("--vm bus starts the firmware in the guest: a board on the bus (--no-firmware) is not there")
+    if args.mode != "lockstep":
+        raise UsageError("--vm bus runs lockstep only: in real time the network between the loop and the "
+                         "guest's bus would be part of the control loop")  # fmt: skip
+    if profile != "twmr":
+        raise UsageError(f"--vm bus carries the twmr bus profile only (the {profile} profile's remote "
+                         "frames do not cross socketcand)")  # fmt: skip
+
+
+def _run(args: argparse.Namespace, bus_server: BusGuest | None) -> HilResult:
+    """The one HIL run of this command (``bus_server``: --vm bus)."""
+    return run_hil(
         args.scenario,
         plant_preset=args.plant,
         design_path=args.design,
@@ -345,22 +389,8 @@ def run(args: argparse.Namespace) -> int:
         record_path=args.record,
         live_port=args.live,
         live_host=args.live_host,
+        bus_server=bus_server,
     )
-    report = _report(res)
-    if args.csv is not None:
-        with atomic_output(args.csv) as tmp:
-            res.sim.write_csv(tmp)
-    if args.plot is not None:
-        from twmr.report.figures import save_comparison
-
-        with atomic_output(args.plot) as tmp:
-            save_comparison([res.sim], tmp, title=f"HIL {res.scenario} on {res.plant} (firmware over CAN)")
-    if args.result_file is not None:
-        args.result_file.write_text(json.dumps(report))
-        return _status_line(res, report)  # the host prints the report and the paths
-    written = [p for p in (args.log, args.csv, args.plot, args.fault_events, args.record) if p is not None]
-    _print_report(args, report, written)
-    return _status_line(res, report)
 
 
 def _status_line(res: HilResult, report: dict) -> int:

@@ -84,6 +84,9 @@ class FirmwareProcess:
         self.exe = exe
         self.name = str(exe)
         self.channel = channel
+        # How to start it again elsewhere (twmr.hil.remote: the same firmware in the vcan guest).
+        self.spec = {"exe": str(exe), "channel": channel, "tick_us": tick_us, "clock": clock,
+                     "extra_args": list(extra_args), "ready_timeout_s": ready_timeout_s}  # fmt: skip
         clock_args = ["--clock", clock] if clock is not None else []
         self.argv = [str(exe), "--channel", channel, "--tick-us", str(tick_us), *clock_args, *extra_args]
         self.ready_timeout_s = ready_timeout_s

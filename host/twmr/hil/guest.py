@@ -26,11 +26,12 @@ PROGRESS_ENV = "TWMR_PROGRESS"
 
 
 def needs_vm(choice: str, interface: str, channel: str) -> bool:
-    """Whether to run in the guest: ``choice`` is auto/always/never; auto = socketcan on a kernel without CAN.
+    """Whether to run the whole command in the guest: ``choice`` is auto/always/never/bus; auto = socketcan on a
+    kernel without CAN; bus = no (only the bus and the firmware go there: ``twmr.hil.remote``).
 
     Raises ``HilError`` naming the commands to create ``channel`` when this kernel has CAN but no such vcan.
     """
-    if choice == "never" or vm.in_guest():
+    if choice in ("never", "bus") or vm.in_guest():
         return False
     if choice == "always":
         return True

@@ -88,6 +88,7 @@ from twmr.wire.transport import Frame, FrameLog, Transport, open_transport
 
 if TYPE_CHECKING:
     from twmr.hil.recording import Recorder
+    from twmr.hil.remote import BusGuest
 
 DEFAULT_FIRMWARE = REPO_ROOT / "build" / "twmr-fw-linux"
 COUNTER_MOD = e2e.COUNTER_MODULUS
@@ -301,6 +302,10 @@ class HilLoop:
         self.run_ids: tuple[int, ...] = watch if report is not None else (proto_mod.TORQUE_COMMAND_ID,)
         if telemetry:
             self.run_ids = FW_IDS
+        elif bus.late_filters and proto_mod.FW_STATUS_ID not in self.run_ids:
+            # The final status is read after DISABLE by listening to FwStatus too; across a network a
+            # heartbeat sent before that change can still be in flight: listen (and predict) all run long.
+            self.run_ids = (*self.run_ids, proto_mod.FW_STATUS_ID)
         self.rx_ids: tuple[int, ...] = ()
         self.counters = {proto_mod.HOST_COMMAND_ID: 0, proto_mod.SIM_CLOCK_ID: 0}
         self.forged: Counter[tuple[int, bytes]] = Counter()
@@ -1009,6 +1014,7 @@ def run_hil(
     record_path: Path | None = None,
     live_port: int | None = None,
     live_host: str = "127.0.0.1",
+    bus_server: BusGuest | None = None,
 ) -> HilResult:
     """Run ``scenario_name`` with the firmware in the loop (the one loop: module docstring).
 
@@ -1043,6 +1049,9 @@ def run_hil(
         parameters, matched disturbance and IMU biases of that Monte Carlo run.
     record_path : an MCAP recording of the run (``twmr.hil.recording``); None for none.
     live_port, live_host : serve the run live to Foxglove (``twmr.hil.liveview``) on this port (0: any free one).
+    bus_server : the bus and the firmware in the vcan guest, the loop here (``twmr.hil.remote.BusGuest``):
+        ``channel`` is the guest's (vcan0), reached through python-can's socketcand interface, and the
+        firmware (a path, or the default build) is started there.
     """
     if mode not in ("lockstep", "realtime"):
         raise UsageError(f"unknown HIL mode {mode!r}; known: lockstep, realtime")
@@ -1075,6 +1084,11 @@ def run_hil(
             raise UsageError("--sample and --faults cannot be combined")
         pl, scen, imu_bias = load_sample(sample, pl, scen)
     fw = firmware_process(firmware, channel, mode, df.ts_s) if isinstance(firmware, Path) else firmware
+    bus_options = None
+    if bus_server is not None:
+        interface, bus_options = "socketcand", bus_server.bus_options
+        if isinstance(fw, FirmwareProcess):
+            fw = bus_server.firmware(fw)
     policy = Policy(on_fault=on_fault or ("stop" if spec is not None else "continue"),
                     record_errors=spec is not None, stop_on_mismatch=spec is not None,
                     restarts=spec.restarts if spec is not None else [])  # fmt: skip
@@ -1090,7 +1104,7 @@ def run_hil(
     log = FrameLog(channel)
     # The bus first: a run that cannot open it raises before anything is written or served (no frame
     # log, no recording, no live link printed for a view that will never stream).
-    bus = open_transport(interface, channel, log, fast=fast)
+    bus = open_transport(interface, channel, log, fast=fast, options=bus_options)
     rec = None
     if record_path is not None or live_port is not None:
         from twmr.hil.liveview import open_recorder  # only recorded runs pay for mcap and foxglove-sdk
@@ -1109,7 +1123,7 @@ def run_hil(
     hl: HilLoop | None = None
     try:
         if spec is not None:
-            rogue = open_transport(interface, channel, log, fast=fast)
+            rogue = open_transport(interface, channel, log, fast=fast, options=bus_options)
             holder: list[HilLoop] = []
             bus = FaultLayer(bus, spec, seed=seed, clock=lambda: holder[0].t_now, rogue=rogue,
                              events_path=events_path)  # fmt: skip

@@ -208,6 +208,35 @@ def _tail(text: str, n: int = 30) -> str:
     return "\n".join(text.rstrip().splitlines()[-n:])
 
 
+def _guest_command(rwdirs: Sequence[Path], timeout_s: float, memory: str, cpus: int | None,
+                   forwards: Sequence[PortForward]) -> list[str]:  # fmt: skip
+    """run-in-guest.sh's command line, up to its ``--``."""
+    if timeout_s <= 0:
+        raise ValueError("run_in_guest: timeout_s must be positive")
+    cmd = ["bash", str(vm_dir() / "run-in-guest.sh")]
+    for d in rwdirs:
+        cmd += ["--rwdir", str(Path(d).resolve())]
+    cmd += ["--memory", memory, "--timeout", f"{timeout_s:g}"]
+    if cpus is not None:
+        cmd += ["--cpus", str(cpus)]
+    for f in forwards:
+        cmd += ["--hostfwd", f.spec]
+    return cmd
+
+
+def start_in_guest(argv: Sequence[str], rwdirs: Sequence[Path] = (), timeout_s: float = 600.0, *,
+                   memory: str = "1G", cpus: int | None = None, env: Mapping[str, str] | None = None,
+                   forwards: Sequence[PortForward] = ()) -> subprocess.Popen[str]:  # fmt: skip
+    """Start ``argv`` in a fresh guest as ``run_in_guest`` does, and return at once: the guest boots while
+    the caller goes on (``twmr.hil.remote`` serves the guest's bus and firmware to a loop here). The
+    process's stdout and stderr are pipes; the caller waits for it, or terminates it."""
+    if not argv:
+        raise ValueError("start_in_guest: empty argv")
+    cmd = [*_guest_command(rwdirs, timeout_s, memory, cpus, forwards), "--", *argv]
+    return subprocess.Popen(cmd, env=_vm_env(env), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
 def run_in_guest(
     argv: Sequence[str],
     rwdirs: Sequence[Path] = (),
@@ -237,18 +266,9 @@ def run_in_guest(
     chunk the command writes to it (its progress lines and bars, as written), plus one line when the
     guest has booted and the command starts. The CompletedProcess then holds the same output as without.
     """
+    cmd = _guest_command(rwdirs, timeout_s, memory, cpus, forwards)
     if not argv:
         raise ValueError("run_in_guest: empty argv")
-    if timeout_s <= 0:
-        raise ValueError("run_in_guest: timeout_s must be positive")
-    cmd = ["bash", str(vm_dir() / "run-in-guest.sh")]
-    for d in rwdirs:
-        cmd += ["--rwdir", str(Path(d).resolve())]
-    cmd += ["--memory", memory, "--timeout", f"{timeout_s:g}"]
-    if cpus is not None:
-        cmd += ["--cpus", str(cpus)]
-    for f in forwards:
-        cmd += ["--hostfwd", f.spec]
     if progress is not None:
         return _run_streaming([*cmd, "--", *argv], timeout_s, cwd, _vm_env(env), check_vm, progress)
     cmd += ["--", *argv]

@@ -889,6 +889,7 @@ class FaultLayer(Transport):
                  rogue: Transport | None = None, events_path: Path | None = None) -> None:  # fmt: skip
         super().__init__(inner.log)
         self.inner = inner
+        self.late_filters = inner.late_filters
         self.spec = spec if isinstance(spec, FaultSpec) else FaultSpec.parse(spec)
         self.clock = clock
         self._t_stamp = 0.0

@@ -25,9 +25,9 @@ import select
 import socket
 import struct
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import can
 
@@ -87,6 +87,10 @@ class Transport:
     plain bus, what was sent; the fault layer adds what it delayed, forged, copied.
     """
 
+    #: Whether receive filters act when a frame is read rather than when it arrives, with frames in flight
+    #: (a bus across a network: socketcand): a filter change can then let through a frame sent before it.
+    late_filters = False
+
     def __init__(self, log: FrameLog) -> None:
         self.log = log
         self.clock: Callable[[], float] = time.time
@@ -131,9 +135,13 @@ class PythonCanTransport(Transport):
         self.bus = bus
 
     @classmethod
-    def open(cls, interface: str, channel: str, log: FrameLog) -> PythonCanTransport:
+    def open(cls, interface: str, channel: str, log: FrameLog,
+             options: Mapping[str, Any] | None = None) -> PythonCanTransport:  # fmt: skip
+        """``can.Bus(interface, channel, **options)`` (the interface's own options: socketcand's host, port)."""
         try:
-            return cls(can.Bus(interface=interface, channel=channel), log)
+            t = cls(can.Bus(interface=interface, channel=channel, **(options or {})), log)
+            t.late_filters = interface == "socketcand"
+            return t
         except (OSError, can.CanError, ValueError, ImportError) as exc:
             raise HilError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 
@@ -217,8 +225,10 @@ class RawSocketcanTransport(Transport):
         self.sock.close()
 
 
-def open_transport(interface: str, channel: str, log: FrameLog, *, fast: bool = True) -> Transport:
-    """The raw fast path for ``socketcan`` (unless ``fast=False``), python-can for everything else."""
-    if interface == "socketcan" and fast and hasattr(socket, "AF_CAN"):
+def open_transport(interface: str, channel: str, log: FrameLog, *, fast: bool = True,
+                   options: Mapping[str, Any] | None = None) -> Transport:  # fmt: skip
+    """The raw fast path for ``socketcan`` (unless ``fast=False``), python-can for everything else
+    (``options``: the python-can interface's own keyword arguments)."""
+    if interface == "socketcan" and fast and hasattr(socket, "AF_CAN") and not options:
         return RawSocketcanTransport(channel, log)
-    return PythonCanTransport.open(interface, channel, log)
+    return PythonCanTransport.open(interface, channel, log, options)
