@@ -29,16 +29,21 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $@
 
-firmware: setup-python build/canserver
+firmware: setup-python build/canserver build/canserver-asan
 	$(MAKE) -C firmware
 	$(MAKE) -C firmware/ports/stm32f4
 	$(TWMR) hil case4-place --build-only   # the pole-placement variant case 4 runs
 	$(TWMR) hil case3-matched --design design/odrive.toml --build-only   # the ODrive bus profile (issue 12)
 
 ## build/canserver: vcan0 of the guest served to a loop on the host (socketcand's raw mode; twmr.hil.remote)
+CANSERVER_CFLAGS := -std=c11 -O2 -Wall -Wextra -Wconversion -Werror
 build/canserver: hil/vm/canserver.c
 	mkdir -p build
-	$(CC) -std=c11 -O2 -Wall -Wextra -Wconversion -Werror -o $@ $<
+	$(CC) $(CANSERVER_CFLAGS) -o $@ $<
+# The vcan suite runs this one (tests/test_canserver_vcan.py): a memory error or UB on a hostile command fails it.
+build/canserver-asan: hil/vm/canserver.c
+	mkdir -p build
+	$(CC) $(CANSERVER_CFLAGS) -g -fsanitize=address,undefined -fno-sanitize-recover=all -o $@ $<
 
 ## hil: the main job — a lockstep HIL run of $(SCENARIO) over vcan (inside the guest kernel when needed)
 hil: setup firmware
@@ -57,7 +62,7 @@ lint: format-check
 C_FORMATTED := firmware/core/fw.c firmware/core/fw.h firmware/core/mode.c firmware/core/mode.h \
 	firmware/core/oismc.c firmware/core/oismc.h firmware/core/proto.c firmware/core/proto.h \
 	firmware/core/estimator.c firmware/core/estimator.h \
-	firmware/ports/linux/main.c
+	firmware/ports/linux/main.c hil/vm/canserver.c
 format-check:
 	clang-format-14 --dry-run --Werror $(C_FORMATTED)
 

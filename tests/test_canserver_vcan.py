@@ -19,11 +19,13 @@ from typing import Any
 import pytest
 
 from twmr.hil import vm as vm
-from twmr.hil.remote import canserver
+from twmr.hil.remote import CANSERVER, canserver
 
 pytestmark = pytest.mark.vcan
 
 CHANNEL = "vcan0"
+#: The sanitizer build (ASan + UBSan, no recovery): a memory error or UB on a hostile command fails the test.
+ASAN = CANSERVER.with_name("canserver-asan")
 _FRAME = struct.Struct("=IB3x8s")
 _EFF = 0x80000000
 
@@ -38,15 +40,18 @@ def _free_port() -> int:
 def server() -> Iterator[int]:
     if not vm.host_has_can() or not vm.vcan_up(CHANNEL):
         pytest.skip(f"needs SocketCAN with {CHANNEL} up: run it inside hil/vm/run-in-guest.sh")
+    canserver()  # up to date (make)
+    exe = ASAN if ASAN.is_file() else CANSERVER  # make firmware builds both
     port = _free_port()
-    p = subprocess.Popen([str(canserver()), "--bind", "127.0.0.1", "--port", str(port)], stdout=subprocess.PIPE,
-                         text=True)  # fmt: skip
+    p = subprocess.Popen([str(exe), "--bind", "127.0.0.1", "--port", str(port)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)  # fmt: skip
     assert p.stdout is not None and p.stdout.readline().strip() == "ready"
     try:
         yield port
     finally:
         p.terminate()
-        p.wait(10)
+        _, err = p.communicate(timeout=10)
+        assert "runtime error" not in err and "AddressSanitizer" not in err, err
 
 
 @pytest.fixture
@@ -129,6 +134,8 @@ def _handshake(port: int) -> socket.socket:
     (b"< send 123 2 1 >", b"< error bad send >"),  # fewer bytes than its length
     (b"< send 123 1 100 >", b"< error bad send >"),  # not a byte
     (b"< bogus >", b"< error unknown command >"),
+    (b"< send 123 1 ff \0 junk >", b"< error bad send >"),  # a NUL byte inside a command
+    (b"x" * 5000 + b"< bogus >", b"< error unknown command >"),  # garbage before a command is skipped
 ])  # fmt: skip
 def test_a_malformed_command_is_answered_and_the_connection_goes_on(server: int, raw: socket.socket, command: bytes,
                                                                    answer: bytes) -> None:  # fmt: skip
@@ -138,6 +145,17 @@ def test_a_malformed_command_is_answered_and_the_connection_goes_on(server: int,
         assert s.recv(64) == answer
         s.sendall(b"< send 456 2 a b >")
         assert _raw_recv(raw) == (0x456, b"\x0a\x0b")
+    finally:
+        s.close()
+
+
+def test_a_command_longer_than_any_valid_one_is_dropped_and_the_connection_goes_on(server: int,
+                                                                                   raw: socket.socket) -> None:
+    s = _handshake(server)
+    try:
+        s.sendall(b"< send 123 1 " + b"f" * 9000)  # never closed: dropped once it cannot be a command
+        s.sendall(b" >< send 456 1 7 >")
+        assert _raw_recv(raw) == (0x456, b"\x07")
     finally:
         s.close()
 

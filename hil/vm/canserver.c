@@ -36,13 +36,20 @@
 #include <sys/time.h>
 #include <unistd.h>
 
-enum { CMD_MAX = 256, BUF_MAX = 8192, OUT_MAX = 65536, MAX_CLIENTS = 8 };
+enum {
+    CMD_MAX = 256,
+    BUF_MAX = 8192,
+    OUT_MAX = 65536,
+    MAX_CLIENTS = 8
+};
 
-static int send_all(int fd, const char *s, size_t n) {
+static int send_all(int fd, const char *s, size_t n)
+{
     while (n > 0) {
         ssize_t w = send(fd, s, n, MSG_NOSIGNAL);
         if (w < 0) {
-            if (errno == EINTR) continue;
+            if (errno == EINTR)
+                continue;
             return -1;
         }
         s += w;
@@ -51,21 +58,29 @@ static int send_all(int fd, const char *s, size_t n) {
     return 0;
 }
 
-static int say(int fd, const char *s) { return send_all(fd, s, strlen(s)); }
+static int say(int fd, const char *s)
+{
+    return send_all(fd, s, strlen(s));
+}
 
-static int open_can(const char *name) {
-    if (strlen(name) >= IFNAMSIZ) return -1;
+static int open_can(const char *name)
+{
+    if (strlen(name) >= IFNAMSIZ)
+        return -1;
     int s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
-    if (s < 0) return -1;
+    if (s < 0)
+        return -1;
     struct ifreq ifr;
     memset(&ifr, 0, sizeof ifr);
     memcpy(ifr.ifr_name, name, strlen(name));
     struct sockaddr_can addr;
     memset(&addr, 0, sizeof addr);
     addr.can_family = AF_CAN;
-    if (ioctl(s, SIOCGIFINDEX, &ifr) < 0) goto fail;
+    if (ioctl(s, SIOCGIFINDEX, &ifr) < 0)
+        goto fail;
     addr.can_ifindex = ifr.ifr_ifindex;
-    if (bind(s, (struct sockaddr *)&addr, sizeof addr) < 0) goto fail;
+    if (bind(s, (struct sockaddr *)&addr, sizeof addr) < 0)
+        goto fail;
     return s;
 fail:
     close(s);
@@ -73,7 +88,8 @@ fail:
 }
 
 /* One frame as `< frame ID SECS.USECS DATA >` (ID: 3 hex digits standard, 8 extended) into out; its length. */
-static size_t format_frame(char *out, size_t cap, const struct can_frame *f) {
+static size_t format_frame(char *out, size_t cap, const struct can_frame *f)
+{
     struct timeval tv;
     gettimeofday(&tv, NULL);
     int n;
@@ -83,7 +99,8 @@ static size_t format_frame(char *out, size_t cap, const struct can_frame *f) {
     else
         n = snprintf(out, cap, "< frame %03X %lld.%06ld ", f->can_id & CAN_SFF_MASK, (long long)tv.tv_sec,
                      (long)tv.tv_usec);
-    if (n < 0 || (size_t)n + 20 > cap) return 0;
+    if (n < 0 || (size_t)n + 20 > cap)
+        return 0;
     size_t len = (size_t)n;
     unsigned dlc = f->len > 8 ? 8u : f->len;
     static const char hex[] = "0123456789ABCDEF";
@@ -96,22 +113,27 @@ static size_t format_frame(char *out, size_t cap, const struct can_frame *f) {
 }
 
 /* `send ID LEN B0 ...` (the text between "< " and " >") onto the bus; 0 on success. */
-static int send_command(int can, const char *args) {
+static int send_command(int can, const char *args)
+{
     char id_s[16];
     unsigned len;
     int used = 0;
-    if (sscanf(args, "%15s %x%n", id_s, &len, &used) != 2 || len > 8) return -1;
+    if (sscanf(args, "%15s %x%n", id_s, &len, &used) != 2 || len > 8)
+        return -1;
     size_t id_digits = strlen(id_s);
     char *end;
     unsigned long id = strtoul(id_s, &end, 16);
-    if (*end != '\0' || (id_digits != 3 && id_digits != 8)) return -1;
+    if (*end != '\0' || (id_digits != 3 && id_digits != 8))
+        return -1;
     struct can_frame f;
     memset(&f, 0, sizeof f);
     if (id_digits == 8) {
-        if (id > CAN_EFF_MASK) return -1;
+        if (id > CAN_EFF_MASK)
+            return -1;
         f.can_id = (canid_t)id | CAN_EFF_FLAG;
     } else {
-        if (id > CAN_SFF_MASK) return -1;
+        if (id > CAN_SFF_MASK)
+            return -1;
         f.can_id = (canid_t)id;
     }
     f.len = (__u8)len;
@@ -119,12 +141,15 @@ static int send_command(int can, const char *args) {
     for (unsigned i = 0; i < len; i++) {
         unsigned b;
         int k = 0;
-        if (sscanf(p, "%x%n", &b, &k) != 1 || b > 0xFF) return -1;
+        if (sscanf(p, "%x%n", &b, &k) != 1 || b > 0xFF)
+            return -1;
         f.data[i] = (__u8)b;
         p += k;
     }
-    while (*p == ' ') p++;
-    if (*p != '\0') return -1;
+    while (*p == ' ')
+        p++;
+    if (*p != '\0')
+        return -1;
     ssize_t w = write(can, &f, sizeof f);
     return w == (ssize_t)sizeof f ? 0 : -1;
 }
@@ -134,26 +159,30 @@ struct client {
     int tcp;
     int can;
     int raw;
-    size_t have;     /* bytes of buf not yet parsed */
-    size_t pending;  /* bytes of out not yet sent */
+    size_t have;    /* bytes of buf not yet parsed */
+    size_t pending; /* bytes of out not yet sent */
     char buf[BUF_MAX];
     char out[OUT_MAX];
 };
 
 static struct client clients[MAX_CLIENTS];
 
-static void drop(struct client *c) {
-    if (c->can >= 0) close(c->can);
+static void drop(struct client *c)
+{
+    if (c->can >= 0)
+        close(c->can);
     close(c->tcp);
     c->tcp = -1;
     c->can = -1;
 }
 
 /* Send what the socket takes now of c's queued frames (non-blocking); -1 when the connection is gone. */
-static int flush(struct client *c) {
+static int flush(struct client *c)
+{
     while (c->pending > 0) {
         ssize_t w = send(c->tcp, c->out, c->pending, MSG_NOSIGNAL | MSG_DONTWAIT);
-        if (w < 0) return (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR) ? 0 : -1;
+        if (w < 0)
+            return (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR) ? 0 : -1;
         memmove(c->out, c->out + w, c->pending - (size_t)w);
         c->pending -= (size_t)w;
     }
@@ -162,25 +191,30 @@ static int flush(struct client *c) {
 
 /* A frame from the bus for c: queued whole, or dropped whole when c does not read (a full receive
  * queue drops frames on a CAN socket too); a client that stalls never stalls the others. */
-static void queue_frame(struct client *c, const struct can_frame *f) {
+static void queue_frame(struct client *c, const struct can_frame *f)
+{
     char line[96];
     size_t n = format_frame(line, sizeof line, f);
-    if (n == 0 || c->pending + n > sizeof c->out) return;
+    if (n == 0 || c->pending + n > sizeof c->out)
+        return;
     memcpy(c->out + c->pending, line, n);
     c->pending += n;
 }
 
 /* A reply to c's command, in order with the frames queued before it. */
-static int reply(struct client *c, const char *text) {
+static int reply(struct client *c, const char *text)
+{
     size_t n = strlen(text);
-    if (c->pending + n > sizeof c->out) return -1; /* a client that sends commands and never reads */
+    if (c->pending + n > sizeof c->out)
+        return -1; /* a client that sends commands and never reads */
     memcpy(c->out + c->pending, text, n);
     c->pending += n;
     return flush(c);
 }
 
 /* Run every complete `< ... >` command in c's buffer; -1 when the connection must end. */
-static int commands(struct client *c) {
+static int commands(struct client *c)
+{
     c->buf[c->have] = '\0';
     char *start = c->buf;
     for (;;) {
@@ -196,8 +230,10 @@ static int commands(struct client *c) {
         }
         *gt = '\0';
         char *cmd = lt + 1;
-        while (*cmd == ' ') cmd++;
-        for (char *e = gt - 1; e >= cmd && *e == ' '; e--) *e = '\0';
+        while (*cmd == ' ')
+            cmd++;
+        for (char *e = gt - 1; e >= cmd && *e == ' '; e--)
+            *e = '\0';
         int rc = 0;
         if (strncmp(cmd, "open ", 5) == 0 && c->can < 0) {
             c->can = open_can(cmd + 5);
@@ -206,23 +242,28 @@ static int commands(struct client *c) {
             c->raw = 1;
             rc = reply(c, "< ok >");
         } else if (strncmp(cmd, "send ", 5) == 0 && c->can >= 0) {
-            if (send_command(c->can, cmd + 5) != 0) rc = reply(c, "< error bad send >");
+            if (send_command(c->can, cmd + 5) != 0)
+                rc = reply(c, "< error bad send >");
         } else {
             rc = reply(c, "< error unknown command >");
         }
-        if (rc < 0) return -1;
+        if (rc < 0)
+            return -1;
         start = gt + 1;
     }
     size_t rest = (size_t)(c->buf + c->have - start);
-    if (rest >= CMD_MAX) rest = 0; /* a command longer than any valid one: drop it */
+    if (rest >= CMD_MAX)
+        rest = 0; /* a command longer than any valid one: drop it */
     memmove(c->buf, start, rest);
     c->have = rest;
     return 0;
 }
 
 /* Serve the listening socket and every client until --once's client leaves (or forever). */
-static int serve(int listener, int once) {
-    for (size_t i = 0; i < MAX_CLIENTS; i++) clients[i].tcp = clients[i].can = -1;
+static int serve(int listener, int once)
+{
+    for (size_t i = 0; i < MAX_CLIENTS; i++)
+        clients[i].tcp = clients[i].can = -1;
     int served = 0;
     for (;;) {
         struct pollfd fds[1 + 2 * MAX_CLIENTS];
@@ -233,7 +274,8 @@ static int serve(int listener, int once) {
         int live = 0;
         for (size_t i = 0; i < MAX_CLIENTS; i++) {
             struct client *c = &clients[i];
-            if (c->tcp < 0) continue;
+            if (c->tcp < 0)
+                continue;
             live++;
             fds[n] = (struct pollfd){c->tcp, (short)(POLLIN | (c->pending > 0 ? POLLOUT : 0)), 0};
             owner[n++] = c;
@@ -242,37 +284,56 @@ static int serve(int listener, int once) {
                 owner[n++] = c;
             }
         }
-        if (once && served && live == 0) return 0;
+        if (once && served && live == 0)
+            return 0;
         if (poll(fds, n, -1) < 0) {
-            if (errno == EINTR) continue;
+            if (errno == EINTR)
+                continue;
             return 1;
         }
         for (nfds_t k = 1; k < n; k++) {
             struct client *c = owner[k];
-            if (c->tcp < 0) continue;
+            if (c->tcp < 0)
+                continue;
             if (fds[k].fd == c->can) {
                 struct can_frame f;
-                if (!(fds[k].revents & POLLIN)) continue;
+                if (!(fds[k].revents & POLLIN))
+                    continue;
                 /* Every frame waiting, then one send: the firmware's frames of a tick in one TCP segment. */
                 while (recv(c->can, &f, sizeof f, MSG_DONTWAIT) == (ssize_t)sizeof f)
-                    if (!(f.can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG))) queue_frame(c, &f);
-                if (flush(c) < 0) drop(c);
+                    if (!(f.can_id & (CAN_ERR_FLAG | CAN_RTR_FLAG)))
+                        queue_frame(c, &f);
+                if (flush(c) < 0)
+                    drop(c);
                 continue;
             }
             if ((fds[k].revents & POLLOUT) && flush(c) < 0) {
                 drop(c);
                 continue;
             }
-            if (!(fds[k].revents & (POLLIN | POLLHUP | POLLERR))) continue;
+            if (!(fds[k].revents & (POLLIN | POLLHUP | POLLERR)))
+                continue;
             ssize_t r = recv(c->tcp, c->buf + c->have, sizeof c->buf - 1 - c->have, 0);
-            if (r <= 0 || (c->have += (size_t)r, commands(c) < 0)) drop(c);
+            if (r <= 0) {
+                drop(c);
+                continue;
+            }
+            /* The parser works on C strings: a NUL byte becomes a character no command has. */
+            for (size_t i = c->have; i < c->have + (size_t)r; i++)
+                if (c->buf[i] == '\0')
+                    c->buf[i] = '?';
+            c->have += (size_t)r;
+            if (commands(c) < 0)
+                drop(c);
         }
         if (fds[0].revents & POLLIN) {
             int t = accept(listener, NULL, NULL);
-            if (t < 0) continue;
+            if (t < 0)
+                continue;
             struct client *slot = NULL;
             for (size_t i = 0; i < MAX_CLIENTS && slot == NULL; i++)
-                if (clients[i].tcp < 0) slot = &clients[i];
+                if (clients[i].tcp < 0)
+                    slot = &clients[i];
             if (slot == NULL) {
                 (void)say(t, "< error too many clients >");
                 close(t);
@@ -285,12 +346,14 @@ static int serve(int listener, int once) {
             slot->raw = 0;
             slot->have = slot->pending = 0;
             served = 1;
-            if (reply(slot, "< hi >") < 0) drop(slot);
+            if (reply(slot, "< hi >") < 0)
+                drop(slot);
         }
     }
 }
 
-int main(int argc, char **argv) {
+int main(int argc, char **argv)
+{
     const char *bind_addr = "0.0.0.0";
     long port = 29536; /* socketcand's default */
     int once = 0;
