@@ -12,6 +12,11 @@ firmware process started as the loop starts it, waiting for its torque reply
 after each sensor set, with no Python model at all (no sensors, oracle or
 plant). It is the fastest any host could run this firmware over this bus
 here; "HIL / floor" is the share of a step that is the firmware and the bus.
+
+On a kernel without CAN it then measures, in the same session, the split run
+(`twmr hil --vm bus`): the loop here at native speed, vcan0 and the firmware in
+a fresh guest, reached through python-can's socketcand interface
+(hil/vm/canserver), clean and with the same faults (`--no-split` skips it).
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ from twmr.errors import UsageError
 from twmr.hil import guest as guest
 from twmr.hil.liveview import ADVERTISE_ENV
 from twmr.hil.loop import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, scenario_design
-from twmr.hil.remote import BusGuest
+from twmr.hil.remote import BusGuest, split_refusal
 from twmr.hil.vm import GUEST_NET_ADDR, PortForward, _check_channel, check_listen, forward_port, in_guest
 from twmr.report.tables import COLUMNS, THESIS_TABLES
 from twmr.sim.continuous import warn_design_eta
@@ -359,12 +359,8 @@ def _check_split(args: argparse.Namespace, profile: str) -> None:
         raise UsageError("--vm bus serves the guest's vcan0 or vcan1: use --interface socketcan --channel vcan0")
     if args.no_firmware:
         raise UsageError("--vm bus starts the firmware in the guest: a board on the bus (--no-firmware) is not there")
-    if args.mode != "lockstep":
-        raise UsageError("--vm bus runs lockstep only: in real time the network between the loop and the "
-                         "guest's bus would be part of the control loop")  # fmt: skip
-    if profile != "twmr":
-        raise UsageError(f"--vm bus carries the twmr bus profile only (the {profile} profile's remote "
-                         "frames do not cross socketcand)")  # fmt: skip
+    if (why := split_refusal(profile, args.mode)) is not None:
+        raise UsageError(f"--vm bus: {why}")
 
 
 def _run(args: argparse.Namespace, bus_server: BusGuest | None) -> HilResult:

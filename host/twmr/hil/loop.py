@@ -1086,6 +1086,10 @@ def run_hil(
     fw = firmware_process(firmware, channel, mode, df.ts_s) if isinstance(firmware, Path) else firmware
     bus_options = None
     if bus_server is not None:
+        from twmr.hil.remote import split_refusal
+
+        if (why := split_refusal(df.bus.profile, mode)) is not None:
+            raise UsageError(why)
         interface, bus_options = "socketcand", bus_server.bus_options
         if isinstance(fw, FirmwareProcess):
             fw = bus_server.firmware(fw)

@@ -47,6 +47,18 @@ BOOT_TIMEOUT_S = 240.0
 _POLL_S = 0.05  # the agent's check for a firmware that ended on its own
 
 
+def split_refusal(profile: str, mode: str) -> str | None:
+    """Why a run of this bus profile and mode cannot be split (None: it can): the one rule, for the command's
+    early check and for ``run_hil``."""
+    if mode != "lockstep":
+        return ("the split run is lockstep only: in real time the network between the loop and the guest's "
+                "bus would be part of the control loop")  # fmt: skip
+    if profile != "twmr":
+        return (f"the split run carries the twmr bus profile only (the {profile} profile's remote frames "
+                "do not cross socketcand)")  # fmt: skip
+    return None
+
+
 def canserver() -> Path:
     """``build/canserver``, built if needed (make decides; the same warnings as the firmware)."""
     r = subprocess.run(["make", "-s", "-C", str(REPO_ROOT), str(CANSERVER.relative_to(REPO_ROOT))],
