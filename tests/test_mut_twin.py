@@ -11,6 +11,7 @@ import pytest
 from twmr.control.designfile import load_design
 from twmr.fixedpoint.formats import OismcConfig, fixed_point_design
 from twmr.mirror.twin import (
+    OISMC_FLAG_TORQUE_LIMIT,
     OISMC_SMOOTHING_RELAY,
     OISMC_SMOOTHING_SATURATION,
     OISMC_SMOOTHING_SIGN,
@@ -112,3 +113,27 @@ def test_the_controller_takes_a_design_or_its_config_and_records_only_when_asked
     rec = TwinController(fx, record=True)
     rec(raw)
     assert rec.trace == [([0] * len(STATE_WORDS), raw)] and len(rec.outputs) == 1
+
+
+def test_a_torque_exactly_at_the_limit_passes_unflagged_and_one_beyond_is_clamped(cfg: OismcConfig) -> None:
+    # oismc.c clamps when |v| > limit: a torque of exactly the limit is no saturation (no flag, no count).
+    vec = _vectors(cfg)
+    tq = [RESULT_WORDS.index(f"torque_raw[{i}]") for i in range(2)]
+    flags, count = RESULT_WORDS.index("saturation_flags"), RESULT_WORDS.index("saturation_count")
+    free = dataclasses.replace(cfg, torque_limit_raw=(1 << 30))
+    raw = step_vectors(free, vec)
+    assert not (raw[:, flags] & (OISMC_FLAG_TORQUE_LIMIT(0) | OISMC_FLAG_TORQUE_LIMIT(1))).any()
+    for wheel in range(2):
+        for sign in (1, -1):
+            k = int(np.argmax(sign * raw[:, tq[wheel]]))  # the largest torque of this sign on this wheel
+            v = int(raw[k, tq[wheel]])
+            assert sign * v > 1
+            rec = vec[k : k + 1]
+            at = step_vectors(dataclasses.replace(cfg, torque_limit_raw=abs(v)), rec)[0]
+            assert at[tq[wheel]] == v and not at[flags] & OISMC_FLAG_TORQUE_LIMIT(wheel)
+            assert at[count] == raw[k, count]
+            below = step_vectors(dataclasses.replace(cfg, torque_limit_raw=abs(v) - 1), rec)[0]
+            assert below[tq[wheel]] == v - sign and below[flags] & OISMC_FLAG_TORQUE_LIMIT(wheel)
+            assert below[count] == raw[k, count] + 1
+            for c in (abs(v), abs(v) - 1):
+                _agree(dataclasses.replace(cfg, torque_limit_raw=c), rec)
