@@ -56,6 +56,7 @@ def guest_call(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
 
 
 def _hil(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    argv = [*argv, "--vm", "always"]  # the whole command in the guest (auto would split this run)
     monkeypatch.setattr(sys, "argv", ["twmr", "hil", *argv])
     with pytest.raises(SystemExit):
         cli.main(["hil", *argv])

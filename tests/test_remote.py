@@ -103,3 +103,41 @@ def test_an_agent_that_goes_away_is_a_hil_error_naming_it() -> None:
         _Lines(s).request({"op": "kill"}, lambda m: None, timeout_s=5)
     s.close()
     srv.close()
+
+
+# ------------------------------------------------ which runs --vm auto splits --
+
+
+@pytest.mark.parametrize(("extra", "where"), [
+    ([], "split"),  # the main job's run: lockstep, the twmr profile, a firmware the runner starts
+    (["--faults", "dup=0.01"], "split"),
+    (["--vm", "bus"], "split"),
+    (["--mode", "realtime"], "guest"),  # the network would sit inside the control loop
+    (["--design", str(Path(__file__).resolve().parents[1] / "design" / "odrive.toml")], "guest"),
+    (["--no-firmware"], "guest"),
+    (["--channel", "vcan7"], "guest"),
+    (["--vm", "always"], "guest"),
+])  # fmt: skip
+def test_auto_splits_the_runs_it_can_on_a_kernel_without_can(extra: list[str], where: str,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    import sys
+
+    from twmr import cli
+    from twmr.commands import hil as hil_cmd
+    from twmr.hil import guest
+
+    def boot(*_: object, **__: object) -> None:
+        raise SystemExit("split")
+
+    def whole(*_: object, **__: object) -> None:
+        raise SystemExit("guest")
+
+    monkeypatch.setattr(guest, "needs_vm", lambda choice, *_: choice in ("auto", "always"))
+    monkeypatch.setattr(hil_cmd, "firmware_for", lambda *_: Path("fw"))
+    monkeypatch.setattr(hil_cmd.BusGuest, "boot", boot)
+    monkeypatch.setattr(guest, "run_command_in_guest", whole)
+    argv = ["hil", "case1-rates", "--duration", "1", *extra]
+    monkeypatch.setattr(sys, "argv", ["twmr", *argv])
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == where

@@ -89,9 +89,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--firmware", type=Path, default=DEFAULT_FIRMWARE, help="Linux firmware executable to start")
     p.add_argument("--no-firmware", action="store_true", help="do not start a firmware: a board is on the bus")
     p.add_argument("--vm", choices=("auto", "always", "never", "bus"), default="auto",
-                   help="run inside the vcan guest kernel: auto = when this kernel has no CAN; bus = only the bus "
-                   "and the firmware in the guest (python-can's socketcand interface), the loop here at native "
-                   "speed (lockstep, twmr bus profile)")  # fmt: skip
+                   help="where the vcan guest kernel comes in: bus = only the bus and the firmware in the guest, "
+                   "the loop here at native speed (python-can's socketcand interface; lockstep, twmr bus "
+                   "profile, vcan0/vcan1); always = the whole command in the guest; never = here; auto = on a "
+                   "kernel without CAN, bus when the run can be split, else always")  # fmt: skip
     p.add_argument("--log", type=Path, help="frame log: .log (candump), .asc or .blf")
     p.add_argument("--csv", type=Path, help="CSV of plant states, torques, sliding variables")
     p.add_argument("--plot", type=Path, help="PNG of the responses, torques and sliding variables")
@@ -307,10 +308,8 @@ def run(args: argparse.Namespace) -> int:
     if args.build_only:
         print(firmware_for(scenario_design(df, scenario(args.scenario))))
         return 0
-    split = args.vm == "bus" and not in_guest()
-    if split:
-        _check_split(args, df.bus.profile)
-    if _needs_vm(args):
+    split = _split(args, df.bus.profile)
+    if not split and _needs_vm(args):
         forward = None
         if args.live is not None:  # checked here, before the build and the boot: free, local, IPv4
             try:
@@ -353,14 +352,27 @@ def run(args: argparse.Namespace) -> int:
 
 
 
-def _check_split(args: argparse.Namespace, profile: str) -> None:
-    """``--vm bus``: what the split run can do, refused before any build or boot."""
+def _split_refusal(args: argparse.Namespace, profile: str) -> str | None:
+    """Why this command's run cannot be split (None: it can): ``--vm bus`` refuses it, ``--vm auto`` then runs
+    the whole command in the guest."""
     if args.interface != "socketcan" or args.channel not in ("vcan0", "vcan1"):
-        raise UsageError("--vm bus serves the guest's vcan0 or vcan1: use --interface socketcan --channel vcan0")
+        return "the split run serves the guest's vcan0 or vcan1: use --interface socketcan --channel vcan0"
     if args.no_firmware:
-        raise UsageError("--vm bus starts the firmware in the guest: a board on the bus (--no-firmware) is not there")
-    if (why := split_refusal(profile, args.mode)) is not None:
-        raise UsageError(f"--vm bus: {why}")
+        return "the split run starts the firmware in the guest: a board on the bus (--no-firmware) is not there"
+    return split_refusal(profile, args.mode)
+
+
+def _split(args: argparse.Namespace, profile: str) -> bool:
+    """Whether the loop runs here with the bus and the firmware in the guest (``--vm bus``, or ``--vm auto`` on
+    a kernel without CAN when the run can be split); raises UsageError for a ``--vm bus`` it cannot do."""
+    if in_guest() or args.vm not in ("bus", "auto"):
+        return False
+    why = _split_refusal(args, profile)
+    if args.vm == "bus":
+        if why is not None:
+            raise UsageError(f"--vm bus: {why}")
+        return True
+    return why is None and guest.needs_vm("auto", args.interface, args.channel)
 
 
 def _run(args: argparse.Namespace, bus_server: BusGuest | None) -> HilResult:
