@@ -394,3 +394,17 @@ def test_on_the_odrive_profile_a_tilt_latch_sends_both_axes_to_idle(olibrary: Pa
     idle = odrive.encode_set_axis_state(odrive.AxisState.IDLE)
     for node in (bus.left_node_id, bus.right_node_id):
         assert (odrive.frame_id(node, odrive.SET_AXIS_STATE), idle) in latched
+
+
+def test_clock_frames_counts_the_valid_simclocks_a_port_watches_for_its_timeout(fx: FixedPointDesign) -> None:
+    # fw.c: fw_clock_frames starts at 0 (fw_init) and counts each valid SimClock, the first one included
+    model = FirmwareModel(fx)
+    assert model.clock_frames == 0
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(0, 10))  # the reference
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(0, 11))  # repeated counter: rejected
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(1, 10))  # no advance: rejected
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(2, 12))
+    model.on_frame(protocol.SIM_CLOCK_ID, CODEC.encode_clock(3, 13))
+    assert model.clock_frames == 3
+    model.reset()
+    assert model.clock_frames == 0
