@@ -185,7 +185,7 @@ class _Spy:
 
 def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
         host_client: tuple[int, str, Path, str] | None = None,
-        spy: _Spy | None = None) -> dict[str, float]:  # fmt: skip
+        spy: _Spy | None = None, bus_server: object | None = None) -> dict[str, float]:  # fmt: skip
     """One run; ``host_client`` = (port, bind address, shared folder, run name): the live client is on the host."""
     from twmr.hil.loop import run_hil
 
@@ -216,7 +216,8 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
     t0 = time.monotonic()
     # A generous step timeout: the emulated guest on a shared, loaded host can stall for over a second.
     try:
-        res = run_hil(scenario, channel=channel, duration_s=duration_s, timeout_s=10.0, **kw)  # type: ignore[arg-type]
+        res = run_hil(scenario, channel=channel, duration_s=duration_s, timeout_s=10.0, bus_server=bus_server,
+                      **kw)  # type: ignore[arg-type]  # fmt: skip
     finally:
         if live and host_client is not None and KINDS[kind] != "idle":
             (host_client[2] / "live-on").unlink(missing_ok=True)
@@ -240,7 +241,7 @@ def one(kind: str, scenario: str, duration_s: float, channel: str, tmp: Path,
 
 def measure(scenario: str, duration_s: float, repeats: int, channel: str,
             host_client: tuple[int, str, Path] | None = None,
-            kinds: tuple[str, ...] = tuple(KINDS)) -> dict[str, object]:  # fmt: skip
+            kinds: tuple[str, ...] = tuple(KINDS), bus_server: object | None = None) -> dict[str, object]:  # fmt: skip
     from twmr.control.designfile import load_design
     from twmr.hil.loop import firmware_for, scenario_design
     from twmr.sim.scenarios import scenario as get
@@ -250,11 +251,11 @@ def measure(scenario: str, duration_s: float, repeats: int, channel: str,
     load_before = _load()
     runs: dict[str, list[dict[str, float]]] = {k: [] for k in kinds}
     spy = _Spy()
-    one("plain", scenario, 0.5, channel, tmp)  # warm-up: imports, page cache
+    one("plain", scenario, 0.5, channel, tmp, bus_server=bus_server)  # warm-up: imports, page cache
     for i in range(repeats):
         for kind in runs:
             hc = (*host_client, f"{kind}-{i}") if host_client is not None and KINDS[kind] is not None else None
-            runs[kind].append(one(kind, scenario, duration_s, channel, tmp, hc, spy))
+            runs[kind].append(one(kind, scenario, duration_s, channel, tmp, hc, spy, bus_server))
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
     # Each configuration against the plain run (b) of the same round (seconds apart, under the same load).
     base = [b["steps_per_s"] for b in runs["plain"]]
@@ -264,7 +265,8 @@ def measure(scenario: str, duration_s: float, repeats: int, channel: str,
         if k != "plain"
     }
     return {
-        "where": "guest kernel (QEMU TCG)" if vm.in_guest() else "native",
+        "where": ("here, bus + firmware in the guest (split)" if bus_server is not None
+                  else "guest kernel (QEMU TCG)" if vm.in_guest() else "native"),
         "client": "host, through the forwarded port" if host_client is not None else "beside the loop",
         "scenario": scenario,
         "duration_s": duration_s,
@@ -299,13 +301,21 @@ def main() -> int:
     ap.add_argument("--kinds", default=",".join(KINDS),
                     help=f"configurations to interleave, comma-separated (default all: {', '.join(KINDS)}); "
                     "plain, the baseline, must be one")  # fmt: skip
+    ap.add_argument("--split", action="store_true",
+                    help="the split run (twmr hil --vm bus): the loop, the recorder and the view here, vcan0 and "
+                    "the firmware in the guest")  # fmt: skip
     ap.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--host-client", nargs=3, metavar=("PORT", "BIND", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     kinds = tuple(args.kinds.split(","))
     if "plain" not in kinds or not set(kinds) <= set(KINDS):
         ap.error(f"--kinds: some of {', '.join(KINDS)}, plain among them")
-    if vm.in_guest() or (vm.host_has_can() and vm.vcan_up(args.channel)):
+    if args.split and not vm.in_guest():
+        from twmr.hil.remote import BusGuest
+
+        with BusGuest.boot() as guest:
+            result = measure(args.scenario, args.duration, args.repeats, args.channel, None, kinds, guest)
+    elif vm.in_guest() or (vm.host_has_can() and vm.vcan_up(args.channel)):
         hc = (int(args.host_client[0]), args.host_client[1], Path(args.host_client[2])) if args.host_client else None
         result = measure(args.scenario, args.duration, args.repeats, args.channel, hc, kinds)
     else:
