@@ -200,8 +200,8 @@ class BusGuest:
                                  forwards=(bus, agent))  # fmt: skip
         try:
             conn = _connect_agent(agent, proc, t0 + BOOT_TIMEOUT_S)
-        except BaseException:
-            _end_guest(proc)
+        except BaseException:  # a failed boot, or Ctrl-C while it boots: stop the guest now
+            _end_guest(proc, wait_s=0.0)
             tmp.cleanup()
             raise
         if progress:
@@ -255,9 +255,10 @@ def _connect_agent(agent: vm.PortForward, proc: subprocess.Popen[str], deadline:
     raise HilError(f"the vcan guest's servers did not come up within {BOOT_TIMEOUT_S:g} s")
 
 
-def _end_guest(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> None:
+def _end_guest(proc: subprocess.Popen[str], wait_s: float = 60.0) -> None:
+    """Let the guest power off on its own within ``wait_s`` (after ``shutdown``), else stop it."""
     try:
-        proc.wait(timeout=timeout_s)
+        proc.wait(timeout=wait_s)
     except subprocess.TimeoutExpired:
         proc.terminate()  # run-in-guest.sh forwards it to the guest
         try:

@@ -149,14 +149,17 @@ class PythonCanTransport(Transport):
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         try:
             self.bus.send(msg)
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:  # OSError: a socketcand connection that went away
             raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
         now = self.clock()
         self.log.add(now, arbitration_id, data, False)
         self.wire.append(Frame(arbitration_id, data, now))
 
     def recv(self, timeout_s: float) -> Frame | None:
-        msg = self.bus.recv(timeout=timeout_s)
+        try:
+            msg = self.bus.recv(timeout=timeout_s)
+        except can.CanError as exc:  # e.g. a bus across a network that went away (socketcand)
+            raise HilError(f"CAN receive failed: {exc}") from exc
         if msg is None:
             return None
         data = bytes(msg.data)
