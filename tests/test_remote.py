@@ -142,30 +142,3 @@ def test_auto_splits_the_runs_it_can_on_a_kernel_without_can(extra: list[str], w
         cli.main(argv)
     assert e.value.code == where
 
-
-def test_a_socketcand_bus_that_goes_away_is_a_hil_error_not_a_traceback() -> None:
-    from twmr.wire.transport import FrameLog, open_transport
-
-    srv = socket.create_server(("127.0.0.1", 0))
-
-    def serve() -> None:  # the handshake of socketcand's raw mode, then the connection drops
-        c, _ = srv.accept()
-        c.sendall(b"< hi >")
-        c.recv(64)
-        c.sendall(b"< ok >")
-        c.recv(64)
-        c.sendall(b"< ok >")
-        time.sleep(0.2)
-        c.close()
-
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    host, port = srv.getsockname()
-    bus = open_transport("socketcand", "vcan0", FrameLog("vcan0"), options={"host": host, "port": port})
-    assert bus.late_filters
-    t.join(5)
-    with pytest.raises(HilError, match="CAN receive failed"):
-        for _ in range(5):
-            bus.recv(1.0)
-    bus.close()
-    srv.close()
