@@ -16,7 +16,9 @@ here; "HIL / floor" is the share of a step that is the firmware and the bus.
 On a kernel without CAN it then measures, in the same session, the split run
 (`twmr hil --vm bus`): the loop here at native speed, vcan0 and the firmware in
 a fresh guest, reached through python-can's socketcand interface
-(hil/vm/canserver), clean and with the same faults (`--no-split` skips it).
+(hil/vm/canserver), clean and with the same faults (`--no-split` skips it),
+with its own bare loop: the same send/echo/RK4 with the echo in the guest,
+started by the guest's agent, and the frame through socketcand.
 """
 
 from __future__ import annotations
@@ -48,8 +50,10 @@ int main(int argc, char **argv) {
     int s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
     struct ifreq ifr; struct sockaddr_can addr; struct can_frame f;
     struct can_filter flt = {0x123, CAN_SFF_MASK};
+    const char *ch = argc > 1 ? argv[1] : "";
+    for (int i = 1; i + 1 < argc; i++) if (strcmp(argv[i], "--channel") == 0) ch = argv[i + 1];  /* as a firmware */
     if (s < 0 || argc < 2) return 1;
-    strncpy(ifr.ifr_name, argv[1], IFNAMSIZ - 1); ifr.ifr_name[IFNAMSIZ - 1] = 0;
+    strncpy(ifr.ifr_name, ch, IFNAMSIZ - 1); ifr.ifr_name[IFNAMSIZ - 1] = 0;
     if (ioctl(s, SIOCGIFINDEX, &ifr) < 0) return 1;
     memset(&addr, 0, sizeof addr); addr.can_family = AF_CAN; addr.can_ifindex = ifr.ifr_ifindex;
     setsockopt(s, SOL_CAN_RAW, CAN_RAW_FILTER, &flt, sizeof flt);
@@ -61,22 +65,38 @@ int main(int argc, char **argv) {
 """
 
 
-def bare_loop(channel: str, steps: int) -> float:
-    """Steps/s of: send one frame, the C echo answers, receive it, one RK4 step of x' = A x in numpy."""
-    import can
-    import numpy as np
-
+def _echo_exe() -> Path:
     exe = Path(tempfile.mkdtemp()) / "can-echo"
     src = exe.with_suffix(".c")
     src.write_text(ECHO_C)
     subprocess.run(["gcc", "-O2", "-o", str(exe), str(src)], check=True)
-    echo = subprocess.Popen([str(exe), channel], stdout=subprocess.PIPE, text=True)
-    assert echo.stdout is not None
-    echo.stdout.readline()
+    return exe
+
+
+def bare_loop(channel: str, steps: int, bus_server: object | None = None) -> float:
+    """Steps/s of: send one frame, the C echo answers, receive it, one RK4 step of x' = A x in numpy.
+
+    ``bus_server`` (a ``twmr.hil.remote.BusGuest``): the split run's baseline, the echo in the guest (started
+    by its agent, as the firmware is) and the frame through python-can's socketcand interface."""
+    import can
+    import numpy as np
+
+    exe = _echo_exe()
+    opts: dict[str, object] = {"interface": "socketcand", **bus_server.bus_options} if bus_server else {}  # type: ignore[attr-defined]
+    if bus_server is not None:
+        from twmr.hil.firmware import FirmwareProcess
+
+        echo = bus_server.firmware(FirmwareProcess(exe, channel, tick_us=0))  # type: ignore[attr-defined]
+        echo.start()
+    else:
+        echo = subprocess.Popen([str(exe), channel], stdout=subprocess.PIPE, text=True)
+        assert echo.stdout is not None
+        echo.stdout.readline()
+        opts["interface"] = "socketcan"
     a = np.eye(6, k=1) * 0.5
     x = np.ones(6)
     h = 0.005
-    with can.Bus(interface="socketcan", channel=channel, can_filters=[{"can_id": 0x124, "can_mask": 0x7FF}]) as bus:
+    with can.Bus(channel=channel, can_filters=[{"can_id": 0x124, "can_mask": 0x7FF}], **opts) as bus:
         t0 = time.perf_counter()
         for _ in range(steps):
             bus.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
@@ -88,7 +108,10 @@ def bare_loop(channel: str, steps: int) -> float:
             k4 = a @ (x + h * k3)
             x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         dt = time.perf_counter() - t0
-    echo.terminate()
+    if isinstance(echo, subprocess.Popen):
+        echo.terminate()
+    else:
+        echo.kill()
     return steps / dt
 
 
@@ -147,7 +170,7 @@ def measure(scenario: str, duration_s: float, channel: str, fast: bool, faults: 
     d = res.to_dict()
     split = bus_server is not None
     where = "here, bus + firmware in the guest" if split else "guest kernel (QEMU TCG)" if vm.in_guest() else "native"
-    base = None if split else bare_loop(channel, 1000)
+    base = bare_loop(channel, 1000, bus_server)
     floor = None
     if faults is None and not split:
         sent = [(fid, data) for _t, fid, data, is_rx in logs[0].records if not is_rx]
