@@ -49,8 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
             "every torque frame bit for bit.\n\n"
             "lockstep: the simulator owns time (step k waits for the reply to set k).\n"
             "realtime: steps are paced at Ts by the wall clock; latency and misses are reported.\n\n"
-            "Where the host kernel has no CAN support, the run happens inside a small guest\n"
-            "kernel with vcan0 (QEMU + virtme-ng, hil/vm/), automatically with --vm auto."
+            "Where the host kernel has no CAN support, a small guest kernel with vcan0 comes\n"
+            "in (QEMU + virtme-ng, hil/vm/), automatically with --vm auto: a lockstep run of the\n"
+            "twmr bus profile keeps its loop here and puts only vcan0 and the firmware in the\n"
+            "guest (--vm bus, the split run: python-can's socketcand interface to hil/vm/canserver);\n"
+            "any other run happens in the guest as a whole (--vm always)."
         ),
         epilog=(
             "examples:\n"
