@@ -531,7 +531,8 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
 
 
 def sample(seed: int, per_module: int, per_c_module: int) -> int:
-    """Seeded sample: per module, mutants the full run killed or documented; each must still be killed or listed."""
+    """Seeded sample: per module, any mutant the last full run counted; each must be killed or listed as
+    equivalent (so a recorded survivor nobody killed or argued fails the sample when drawn)."""
     equiv = equivalents()
     results = load_committed_ids()
     rng = random.Random(seed)
