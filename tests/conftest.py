@@ -81,3 +81,21 @@ def vcan_firmware() -> None:
         pytest.skip(f"{VCAN_CHANNEL} is not up: {'; '.join(vm.vcan_setup_commands(VCAN_CHANNEL))}")
     if not (DEFAULT_FIRMWARE.exists() and DEFAULT_FIRMWARE.with_name("twmr-fw-linux-asan").exists()):
         subprocess.run(["make", "-C", str(DEFAULT_FIRMWARE.parents[1] / "firmware")], check=True)
+
+
+# The default design's fixed-point form and the default core compiled for in-process use; a test module that
+# needs another design (word16, the ODrive profile) defines its own fixture of the same name.
+@pytest.fixture(scope="module")
+def fx():  # type: ignore[no-untyped-def]
+    from twmr.control.designfile import load_design
+    from twmr.fixedpoint.formats import fixed_point_design
+
+    return fixed_point_design(load_design())
+
+
+@pytest.fixture(scope="module")
+def library():  # type: ignore[no-untyped-def]
+    from twmr.target import inproc
+
+    return inproc.build()
+

@@ -18,8 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twmr.control.designfile import load_design
-from twmr.fixedpoint.formats import fixed_point_design
 from twmr.target import build as fwbuild
 from twmr.target import fuzzprog as fuzzprog
 
@@ -42,10 +40,6 @@ def replay(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert r.returncode == 0, r.stderr
     return exe
 
-
-@pytest.fixture(scope="module")
-def fx():  # type: ignore[no-untyped-def]
-    return fixed_point_design(load_design())
 
 
 def _c_traces(exe: Path, files: list[Path]) -> dict[str, list[str]]:

@@ -11,8 +11,6 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import pytest
-
 from twmr.mirror.fwmodel import FirmwareModel
 from twmr.target import inproc as inproc
 from twmr.wire import protocol as protocol
@@ -21,10 +19,6 @@ REPO = Path(__file__).resolve().parents[1]
 CORE = REPO / "firmware" / "core"
 GEN = REPO / "firmware" / "generated"
 
-
-@pytest.fixture(scope="module")
-def library() -> Path:
-    return inproc.build()
 
 
 def test_the_endpoint_boots_answers_and_reports_its_exit_summary(library: Path):

@@ -22,14 +22,6 @@ from twmr.wire import protocol as protocol
 CODEC = protocol.protocol()
 
 
-@pytest.fixture(scope="module")
-def fx() -> FixedPointDesign:
-    return fixed_point_design(load_design())
-
-
-@pytest.fixture(scope="module")
-def library() -> Path:
-    return inproc.build()
 
 
 def _pair(library: Path, fx: FixedPointDesign) -> tuple[inproc.InProcessFirmware, FirmwareModel]:

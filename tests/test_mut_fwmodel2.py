@@ -35,14 +35,6 @@ IMU, LEFT, RIGHT = protocol.SENSOR_IDS
 INT32_MIN, INT16_MIN = -0x80000000, -0x8000
 
 
-@pytest.fixture(scope="module")
-def fx() -> FixedPointDesign:
-    return fixed_point_design(load_design())
-
-
-@pytest.fixture(scope="module")
-def library() -> Path:
-    return inproc.build()
 
 
 def _frame(fid: int, layout: struct.Struct, counter: int, *fields: int) -> bytes:
@@ -361,8 +353,10 @@ def test_on_the_odrive_profile_the_last_torque_is_each_axis_own(olibrary: Path, 
 
     for side, node in enumerate(nodes):
         send(odrive.frame_id(node, odrive.HEARTBEAT), odrive.encode_heartbeat(0, 8))
-        send(odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES),
-             odrive.encode_encoder_estimates(odrive.f32_bits(0.3 - side), odrive.f32_bits(1.5 * side - 0.4)))
+        send(
+            odrive.frame_id(node, odrive.GET_ENCODER_ESTIMATES),
+            odrive.encode_encoder_estimates(odrive.f32_bits(0.3 - side), odrive.f32_bits(1.5 * side - 0.4)),
+        )
     send(protocol.HOST_COMMAND_ID, CODEC.encode_command(0, int(protocol.ModeRequest.ENABLE), 0, 900))
     differ = False
     for k in range(6):
