@@ -72,3 +72,38 @@ def test_lockstep_runs_the_firmware_on_the_simulators_clock_and_realtime_on_its_
     assert real.argv == [str(FW), "--channel", "vcan0", "--tick-us", "2000"]
     assert firmware_process(FW, "vcan0", "realtime", 0.0049996).argv[4] == "5000"  # rounded, not truncated
     assert CLOCK_TIMEOUT_MS >= 1000 and math.isfinite(CLOCK_TIMEOUT_MS)
+
+
+# ------------------------------------------------ a run's result, field by field --
+
+
+def test_a_runs_result_holds_what_the_run_did(tmp_path: Path) -> None:
+    from fakefw import ModelFirmware
+    from twmr.control.designfile import load_design
+    from twmr.fixedpoint.formats import fixed_point_design
+    from twmr.hil.loop import TIMING_PARTS, run_hil, scenario_design
+    from twmr.sim.scenarios import scenario
+    from twmr.wire import protocol as proto
+
+    name, duration = "case1-tilt-position", 0.25
+    fx = fixed_point_design(scenario_design(load_design(), scenario(name)))
+    fw = ModelFirmware(fx, "mut-loop-result")
+    log = tmp_path / "r.log"
+    res = run_hil(name, interface="virtual", channel="mut-loop-result", firmware=fw, duration_s=duration,
+                  log_path=log)  # fmt: skip
+    steps = 51
+    assert (res.scenario, res.plant, res.mode, res.interface, res.channel) == (
+        name, "table-5.1", "lockstep", "virtual", "mut-loop-result")  # fmt: skip
+    assert res.ts_s == 0.005 and res.steps == steps and res.mismatches == 0 and res.mismatch_examples == []
+    assert res.firmware == fw.name and res.design_sha256 == fx.design.sha256() and res.log_path == str(log)
+    np.testing.assert_allclose(res.sim.t, np.arange(steps) * 0.005)
+    assert res.sim.x.shape == (steps, 6) and res.sim.u.shape == (steps, 2) and res.sim.controller == "oismc-firmware"
+    # s on the wire is scaled by 2^-s_frac back to the controller's units: it is small, not the raw integers
+    assert 0 < np.abs(res.sim.s).max() < 100 and np.abs(res.sim.s).max() * 2.0**fx.s_frac > 100
+    assert res.latency_s.shape == (steps,) and (res.latency_s > 0).all() and res.deadline_misses == 0
+    assert res.final_status["mode"] == proto.Mode.IDLE and set(res.final_status) == set(proto.StatusFrame._fields)
+    assert res.rejects == dict.fromkeys(res.rejects, 0) and len(res.rejects) == 6  # the model's exit counters
+    # every step sends the clock and the three sensor frames; ENABLE and DISABLE one HostCommand each
+    assert res.frames_sent == 4 * steps + 2 + 1 and res.frames_received >= steps + 2
+    assert tuple(res.timing_s) == TIMING_PARTS and all(v > 0 for v in res.timing_s.values())
+    assert res.fell_t_s is None and res.faults is None
