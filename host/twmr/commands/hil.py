@@ -334,6 +334,8 @@ def run(args: argparse.Namespace) -> int:
     if guest.progress_wanted():
         dur = f"{args.duration:g} s" if args.duration else f"{scenario(args.scenario).duration_s:g} s (the scenario's)"
         print(f"twmr: hil {args.scenario}: {dur} {args.mode} over {args.interface}:{args.channel}", file=sys.stderr)
+    if split and args.firmware == DEFAULT_FIRMWARE:
+        firmware_for(scenario_design(df, scenario(args.scenario)))  # a build that fails does so before the boot
     with contextlib.ExitStack() as stack:
         bus_server = stack.enter_context(BusGuest.boot()) if split else None
         res = _run(args, bus_server)
@@ -352,7 +354,6 @@ def run(args: argparse.Namespace) -> int:
     written = [p for p in (args.log, args.csv, args.plot, args.fault_events, args.record) if p is not None]
     _print_report(args, report, written)
     return _status_line(res, report)
-
 
 
 def _split_refusal(args: argparse.Namespace, profile: str) -> str | None:
