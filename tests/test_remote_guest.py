@@ -3,14 +3,13 @@
 Boots the guest once (marker ``vm``; ``make test-host`` requires it) and runs through it what the loop
 runs anywhere: a plain lockstep run where every firmware frame matches the oracle and the result equals
 the sampled simulation's, and a faulted run with a firmware restart, whose fault layer opens a second
-client on the guest's bus. Then the command itself, with its outputs written here.
+client on the guest's bus. Then the command itself (``--vm bus``, what auto picks here), on the same guest, with its
+outputs written here.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -67,14 +66,26 @@ def test_a_faulted_split_run_with_a_restart_is_handled_safely(guest: BusGuest) -
     assert rep["restarts"] == [0.5] and rep["restarts_detected"] and rep["balance_held"], rep
 
 
-def test_the_command_runs_split_and_writes_its_outputs_here(tmp_path: Path) -> None:
+def test_the_command_runs_split_and_writes_its_outputs_here(guest: BusGuest, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    # The command split (what auto picks on a kernel without CAN), on the module's guest: a second boot costs a minute.
+    from twmr import cli
+    from twmr.commands import hil as hil_cmd
+
+    class Borrowed:
+        def __enter__(self) -> BusGuest:
+            return guest
+
+        def __exit__(self, *exc: object) -> None:
+            pass  # the module's fixture stops it
+
+    monkeypatch.setattr(hil_cmd.BusGuest, "boot", lambda *a, **kw: Borrowed())
     csv = tmp_path / "run.csv"
-    cmd = [sys.executable, "-m", "twmr.cli", "hil", SCEN, "--vm", "bus", "--duration", "0.5", "--csv", str(csv),
-           "--json"]  # fmt: skip
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600,
-                       env={**os.environ, "PYTHONPATH": str(REPO / "host")})  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+    argv = ["hil", SCEN, "--vm", "bus", "--duration", "0.5", "--csv", str(csv), "--json"]
+    monkeypatch.setattr(sys, "argv", ["twmr", *argv])
+    assert cli.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
     assert out["mismatches"] == 0 and out["steps"] == 101 and out["interface"] == "socketcand"
-    assert "booting the vcan guest for the bus and the firmware" in r.stderr
+    assert "(in the vcan guest)" in out["firmware"]
     assert csv.is_file() and len(csv.read_text().splitlines()) == 2 + 101  # a comment line, the header, a row a step
