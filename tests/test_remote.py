@@ -66,6 +66,17 @@ def test_a_firmware_ending_on_its_own_is_reported_with_status_and_counters(agent
     assert list(s.rejects.values()) == [1, 2, 3, 4, 5, 6]
 
 
+def test_a_kill_that_crosses_an_exit_on_its_own_returns_that_exits_summary(agent: _Lines, tmp_path: Path) -> None:
+    # The exit event is on its way when the loop asks for a kill: the exit's status and counters are the answer.
+    exe = _script(tmp_path, "fw", f'echo ready\necho "{SUMMARY}" >&2\nexit 3\n')
+    fw = _fw(agent, exe)
+    fw.start()
+    time.sleep(1.0)  # the agent has seen the exit and sent the event; nobody has read it yet
+    s = fw.kill()
+    assert s.status == 3 and list(s.rejects.values()) == [1, 2, 3, 4, 5, 6]
+    assert not fw.alive()
+
+
 def test_kill_and_stop_end_a_running_firmware_and_a_restart_gets_a_fresh_one(agent: _Lines, tmp_path: Path) -> None:
     on_term = f'trap \'echo "{SUMMARY}" >&2; exit 0\' TERM\n'
     exe = _script(tmp_path, "fw", on_term + "echo ready\nwhile :; do sleep 0.05; done\n")

@@ -101,7 +101,7 @@ class FirmwareProcess:
             summary = self.kill()
             raise HilError(
                 f"firmware did not become ready on {self.channel} within {self.ready_timeout_s:g} s: "
-                f"{_tail(summary.stderr)}"
+                f"{stderr_tail(summary.stderr)}"
             )
 
     def alive(self) -> bool:
@@ -133,8 +133,9 @@ class FirmwareProcess:
         proc = self.proc
         rc = proc.poll() if proc is not None else None
         err = proc.stderr.read() if proc is not None and proc.stderr is not None and rc is not None else ""
-        return f"firmware exited with status {rc}: {_tail(err)}"
+        return f"firmware exited with status {rc}: {stderr_tail(err)}"
 
 
-def _tail(stderr: str) -> str:
+def stderr_tail(stderr: str) -> str:
+    """The last lines of a firmware's stderr on one line (its exit, as the loop reports it)."""
     return " | ".join(stderr.strip().splitlines()[-5:]) or "(no output)"

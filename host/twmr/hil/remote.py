@@ -36,7 +36,7 @@ from typing import Any
 from twmr.errors import HilError
 from twmr.files import REPO_ROOT
 from twmr.hil import vm as vm
-from twmr.hil.firmware import ExitSummary, FirmwareProcess
+from twmr.hil.firmware import ExitSummary, FirmwareProcess, stderr_tail
 
 CANSERVER = REPO_ROOT / "build" / "canserver"
 #: The guest's ports (forwarded from free host ports): socketcand's default, and the next one for the agent.
@@ -102,7 +102,9 @@ class RemoteFirmware:
             return ended if ended is not None else ExitSummary(None)
         reply = self.conn.request({"op": op}, self._event)
         self.running = False
-        self.ended = None
+        ended, self.ended = self.ended, None
+        if ended is not None:  # it ended on its own just before: that exit has its status and counters
+            return ended
         return ExitSummary.from_stderr(reply.get("status"), str(reply.get("stderr", "")))
 
     def kill(self) -> ExitSummary:
@@ -116,8 +118,7 @@ class RemoteFirmware:
         e = self.ended
         if e is None:
             return "firmware exited (the guest's agent gave no status)"
-        tail = " | ".join(e.stderr.strip().splitlines()[-5:]) or "(no output)"
-        return f"firmware exited with status {e.status}: {tail}"
+        return f"firmware exited with status {e.status}: {stderr_tail(e.stderr)}"
 
 
 class _Lines:
