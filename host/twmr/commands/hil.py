@@ -20,7 +20,7 @@ from twmr.commands._common import (
     print_written,
     seed_type,
 )
-from twmr.control.designfile import load_design
+from twmr.control.designfile import DesignFile, load_design
 from twmr.errors import UsageError
 from twmr.hil import guest as guest
 from twmr.hil.liveview import ADVERTISE_ENV
@@ -319,10 +319,7 @@ def run(args: argparse.Namespace) -> int:
                 forward = forward_port(args.live_host, args.live)
             except ValueError as exc:
                 raise UsageError(f"--live {args.live} --live-host {args.live_host}: {exc}") from None
-        if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
-            # Build on the host: a compiler inside the emulated guest is slow.
-            print(f"twmr: firmware: building (or reusing) the build of {df.source}", file=sys.stderr)
-            print(f"twmr: firmware: {firmware_for(scenario_design(df, scenario(args.scenario)))}", file=sys.stderr)
+        _build_before_boot(args, df)
         argv = [a for a in sys.argv[2:]] if sys.argv[1:2] == ["hil"] else _rebuild_argv(args)
         return _in_guest(args, _strip_vm(argv), forward)
     if args.live is not None and not args.build_only:
@@ -334,8 +331,8 @@ def run(args: argparse.Namespace) -> int:
     if guest.progress_wanted():
         dur = f"{args.duration:g} s" if args.duration else f"{scenario(args.scenario).duration_s:g} s (the scenario's)"
         print(f"twmr: hil {args.scenario}: {dur} {args.mode} over {args.interface}:{args.channel}", file=sys.stderr)
-    if split and args.firmware == DEFAULT_FIRMWARE:
-        firmware_for(scenario_design(df, scenario(args.scenario)))  # a build that fails does so before the boot
+    if split:
+        _build_before_boot(args, df)
     with contextlib.ExitStack() as stack:
         bus_server = stack.enter_context(BusGuest.boot()) if split else None
         res = _run(args, bus_server)
@@ -354,6 +351,14 @@ def run(args: argparse.Namespace) -> int:
     written = [p for p in (args.log, args.csv, args.plot, args.fault_events, args.record) if p is not None]
     _print_report(args, report, written)
     return _status_line(res, report)
+
+
+def _build_before_boot(args: argparse.Namespace, df: DesignFile) -> None:
+    """The default firmware built here, before a guest boots (whole or split run): a compiler inside the emulated
+    guest is slow, and a build that fails must not cost a boot."""
+    if not args.no_firmware and args.firmware == DEFAULT_FIRMWARE:
+        print(f"twmr: firmware: building (or reusing) the build of {df.source}", file=sys.stderr)
+        print(f"twmr: firmware: {firmware_for(scenario_design(df, scenario(args.scenario)))}", file=sys.stderr)
 
 
 def _split_refusal(args: argparse.Namespace, profile: str) -> str | None:
