@@ -52,3 +52,32 @@ def test_sample_ids_are_the_counted_mutants_of_the_verdicts(mutate) -> None:
 def test_score_counts_equivalents_and_leaves_invalid_out(mutate) -> None:
     res = {"mutants": {"a": "killed", "b": "survived", "c": "survived", "d": "invalid", "e": "timeout"}}
     assert mutate.score(res, {"b": "same value"}) == (2, 1, 4, ["c"])
+
+
+def test_a_resumed_run_keeps_only_the_verdicts_whose_function_and_module_are_unchanged(mutate, tmp_path: Path) -> None:
+    src = tmp_path / "m.py"
+    src.write_text("K = 1\n\n\ndef f(x):\n    return x + K\n\n\nclass C:\n    def m(self):\n        return 2\n")
+    then = mutate._function_sources(src)
+    assert set(then) == {"x_f", "x\u01c1C\u01c1m", mutate._REST}
+    method = "twmr.m.x\u01c1C\u01c1m__mutmut_1"
+    res = {"sources": then, "mutants": {"twmr.m.x_f__mutmut_1": "killed", method: "survived"}}
+    assert mutate._kept(res, then) == res["mutants"]
+    src.write_text(src.read_text().replace("return 2", "return 3"))  # a method changed: its verdicts go
+    assert mutate._kept(res, mutate._function_sources(src)) == {"twmr.m.x_f__mutmut_1": "killed"}
+    src.write_text(src.read_text().replace("K = 1", "K = 2"))  # the rest changed: any verdict may be wrong
+    assert mutate._kept(res, mutate._function_sources(src)) == {}
+    assert mutate._kept({"mutants": res["mutants"]}, then) == {}  # a result without sources: nothing to trust
+
+
+def test_the_sample_of_an_interrupted_run_draws_only_its_settled_verdicts(mutate, monkeypatch, capsys) -> None:
+    res = {"module": "wire.e2e", "kind": "py", "unchecked": 5, "mutants": {
+        "twmr.wire.e2e.x_f__mutmut_1": "killed", "twmr.wire.e2e.x_f__mutmut_2": "survived",
+        "twmr.wire.e2e.x_f__mutmut_3": "survived"}}  # fmt: skip
+    monkeypatch.setattr(mutate, "load_results", lambda: {"wire.e2e": res})
+    monkeypatch.setattr(mutate, "modules", lambda: [mutate.Module("py", "wire/e2e.py", ())])
+    monkeypatch.setattr(mutate, "equivalents", lambda: {"twmr.wire.e2e.x_f__mutmut_3": "same"})
+    tested: list[str] = []
+    monkeypatch.setattr(mutate, "_test_one", lambda mid, cache: tested.append(mid) or "killed")
+    assert mutate.sample(1, 5, 1) == 0
+    assert sorted(tested) == ["twmr.wire.e2e.x_f__mutmut_1", "twmr.wire.e2e.x_f__mutmut_3"]  # not the survivor
+    assert "run interrupted (5 mutants unchecked)" in capsys.readouterr().out

@@ -7,6 +7,8 @@ the last full run are committed, one small JSON per module (docs/mutation/MODULE
 the CI sample's mutant ids are both derived from them, so a fresh clone reports what was measured.
 
     python tools/mutate.py run [--module M ...]   # full run, a module at a time; writes docs/mutation/M.json
+    python tools/mutate.py collect M              # an interrupted run's verdicts so far, into docs/mutation/M.json
+    python tools/mutate.py run --resume --module M  # the rest of an interrupted (collected) run, another day
     python tools/mutate.py report                 # the score table of docs/testing.md from those results
     python tools/mutate.py sample [--seed N]      # a seeded sample (CI): exit 1 on a survivor not documented
     python tools/mutate.py check MUTANT_ID ...    # re-test given mutants against today's tests
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import hashlib
 import json
 import os
 import random
@@ -143,7 +146,9 @@ def _mutmut_section(mod: Module) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_python(mod: Module, jobs: int) -> dict:
+def run_python(mod: Module, jobs: int, resume: dict | None = None) -> dict:
+    """mutmut's run of the module in a fresh stage; ``resume`` (an interrupted run's recorded result): only the
+    mutants it has no verdict for, or whose function changed since (``_kept``), and the two merged."""
     stage = BUILD / "py" / mod.name
     _stage(stage)
     with open(stage / "pyproject.toml", "a") as f:
@@ -152,9 +157,16 @@ def run_python(mod: Module, jobs: int) -> dict:
     env.pop("TWMR_REQUIRE_MARKERS", None)
     t0 = time.monotonic()
     log = stage / "mutmut.log"
+    kept: dict[str, str] = {}
+    todo: list[str] = []
+    if resume is not None:
+        _generate_mutants(stage)
+        kept = _kept(resume, _function_sources(ROOT / "host" / "twmr" / mod.path))
+        todo = sorted(set(_mutmut_statuses(stage)) - set(kept))
+        print(f"mutate: {mod.name}: resuming: {len(kept)} verdicts kept, {len(todo)} mutants to run", flush=True)
     with open(log, "w") as out:
         rc = subprocess.run(
-            [str(VENV_BIN / "mutmut"), "run", "--max-children", str(jobs)],
+            [str(VENV_BIN / "mutmut"), "run", "--max-children", str(jobs), *todo],
             cwd=stage,
             env=env,
             stdout=out,
@@ -165,6 +177,8 @@ def run_python(mod: Module, jobs: int) -> dict:
     statuses = _mutmut_statuses(stage)
     if rc != 0 or not statuses:
         raise SystemExit(f"mutate: mutmut failed on {mod.name} (exit {rc}); see {log}")
+    statuses = {**statuses, **kept}
+    unchecked = sum(st == "not checked" for st in statuses.values())
     # mutmut forks its mutants from a process that imported the module unmutated, so a mutant in code that runs
     # at import (a CRC table built at load) cannot act there: every survivor is re-tested in a fresh process.
     cache = {mod.name: stage}
@@ -172,8 +186,74 @@ def run_python(mod: Module, jobs: int) -> dict:
     for mid, status in statuses.items():
         if status not in STATUS_KILLED and _function_of(mid) in at_import:
             statuses[mid] = _test_one(mid, cache)
-    wall = time.monotonic() - t0
-    return {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "load_avg": _load(), "mutants": statuses}
+    wall = time.monotonic() - t0 + float((resume or {}).get("wall_s") or 0.0)
+    res = {"module": mod.name, "kind": "py", "wall_s": round(wall, 1), "load_avg": _load(), "mutants": statuses,
+           "sources": _function_sources(stage / "src" / "twmr" / mod.path)}  # fmt: skip
+    if unchecked:
+        res["mutants"] = {k: v for k, v in statuses.items() if v != "not checked"}
+        res["unchecked"] = unchecked
+    return res
+
+
+def _generate_mutants(stage: Path) -> None:
+    """mutmut's generation step alone (no test run): writes mutants/ with every mutant of the module."""
+    subprocess.run(
+        [
+            str(VENV_BIN / "python"),
+            "-c",
+            "from mutmut.__main__ import copy_src_dir, create_mutants; copy_src_dir(); create_mutants(1)",
+        ],
+        cwd=stage,
+        check=True,
+        capture_output=True,
+    )
+
+
+_REST = "<module>"  # the key of everything outside the functions: a changed constant can change any verdict
+
+
+def _function_sources(path: Path) -> dict[str, str]:
+    """A hash of each function's and method's source, keyed as mutmut names their mutants (x_f, xǁClsǁm), and of
+    the rest of the module: a recorded verdict holds while its function and the rest are unchanged."""
+    text = path.read_text()
+    tree = ast.parse(text)
+    out: dict[str, str] = {}
+    spans: list[tuple[int, int]] = []
+
+    def add(key: str, node: ast.FunctionDef | ast.AsyncFunctionDef) -> None:
+        seg = ast.get_source_segment(text, node) or ""
+        out[key] = hashlib.sha256(seg.encode()).hexdigest()[:16]
+        spans.append((node.lineno, node.end_lineno or node.lineno))
+
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            add(f"x_{node.name}", node)
+        elif isinstance(node, ast.ClassDef):
+            for m in node.body:
+                if isinstance(m, ast.FunctionDef | ast.AsyncFunctionDef):
+                    add(f"x\u01c1{node.name}\u01c1{m.name}", m)
+    lines = text.splitlines()
+    inside = {i for a, b in spans for i in range(a, b + 1)}
+    rest = "\n".join(line for i, line in enumerate(lines, 1) if i not in inside)
+    out[_REST] = hashlib.sha256(rest.encode()).hexdigest()[:16]
+    return out
+
+
+def _kept(res: dict, now: dict[str, str]) -> dict[str, str]:
+    """The verdicts of a recorded run that still hold for today's source (see ``_function_sources``)."""
+    then = res.get("sources") or {}
+    if not then or then.get(_REST) != now.get(_REST):
+        return {}
+    return {
+        mid: st
+        for mid, st in res["mutants"].items()
+        if _mangled(mid) in now and then.get(_mangled(mid)) == now[_mangled(mid)]
+    }
+
+
+def _mangled(mutant_id: str) -> str:
+    """twmr.m.xǁClsǁmeth__mutmut_1 -> xǁClsǁmeth (the key of ``_function_sources``)."""
+    return mutant_id.rpartition(".")[2].partition("__mutmut_")[0]
 
 
 def rerun_python(mod: Module, ids: list[str], jobs: int) -> dict[str, str]:
@@ -233,11 +313,19 @@ def _mutmut_statuses(stage: Path) -> dict[str, str]:
     return statuses
 
 
-def collect_python(mod: Module) -> dict:
-    """The verdicts of an interrupted mutmut run so far (the mutants it had not reached are left out)."""
-    statuses = _mutmut_statuses(BUILD / "py" / mod.name)
-    done = {k: v for k, v in statuses.items() if v != "not checked"}
-    return {"module": mod.name, "kind": "py", "wall_s": None, "mutants": done, "unchecked": len(statuses) - len(done)}
+def collect_python(mod: Module, recorded: dict | None) -> dict:
+    """The verdicts of an interrupted mutmut run so far (the mutants it had not reached are left out), with those
+    of the ``recorded`` run it resumed that still hold; the staged source's hashes, for the next resume."""
+    stage = BUILD / "py" / mod.name
+    statuses = _mutmut_statuses(stage)
+    sources = _function_sources(stage / "src" / "twmr" / mod.path)
+    done = {
+        **(_kept(recorded, sources) if recorded else {}),
+        **{k: v for k, v in statuses.items() if v != "not checked"},
+    }
+    done = {k: v for k, v in done.items() if k in statuses}
+    return {"module": mod.name, "kind": "py", "wall_s": None, "mutants": done, "unchecked": len(statuses) - len(done),
+            "sources": sources}  # fmt: skip
 
 
 def _called_at_import(path: Path) -> set[str]:
@@ -507,18 +595,7 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
         _stage(stage)
         with open(stage / "pyproject.toml", "a") as f:
             f.write(_mutmut_section(mod))
-        # mutmut's generation step alone (no test run): writes mutants/ with every mutant of the module.
-        subprocess.run(
-            [
-                str(VENV_BIN / "python"),
-                "-c",
-                "import os, sys; from mutmut.__main__ import copy_src_dir, create_mutants;"
-                "copy_src_dir(); create_mutants(1)",
-            ],
-            cwd=stage,
-            check=True,
-            capture_output=True,
-        )
+        _generate_mutants(stage)
         cache[mod.name] = stage
     src = stage / "src" / "twmr" / mod.path
     original = (ROOT / "host" / "twmr" / mod.path).read_bytes()
@@ -541,8 +618,16 @@ def sample(seed: int, per_module: int, per_c_module: int) -> int:
     if missing:
         # Said, not failed: the score table shows these modules as "not run", and make mutate fails on it.
         print(f"mutate: no mutants recorded for {', '.join(missing)} in docs/mutation/ (run make mutate)")
+    recorded = load_results()
     for mod in modules():
         ids = sorted(results.get(mod.name, []))
+        if recorded.get(mod.name, {}).get("unchecked"):
+            # An interrupted run's survivors are its work still to do (the table says "run interrupted", make mutate
+            # fails on it): drawn from are the verdicts it has settled, which must still hold.
+            res = recorded[mod.name]
+            ids = [m for m in ids if res["mutants"][m] in STATUS_KILLED or m in equiv]
+            print(f"mutate: {mod.name}: run interrupted ({res['unchecked']} mutants unchecked); sampled from "
+                  "its killed and equivalent mutants")  # fmt: skip
         want = per_c_module if mod.kind == "c" else per_module  # a C mutant costs a build of the core tests
         picked += rng.sample(ids, min(want, len(ids)))
     cache: dict[str, Path] = {}
@@ -578,6 +663,9 @@ def main(argv: list[str] | None = None) -> int:
     p_run = sub.add_parser("run", help="full mutation run, a module at a time")
     p_run.add_argument("--module", action="append", help="a module name (e.g. wire.e2e, oismc.c); default all")
     p_run.add_argument("--jobs", type=int, default=int(os.environ.get("MUTATE_JOBS", "1")))
+    p_run.add_argument("--resume", action="store_true",
+                       help="run only what the module's recorded (interrupted) run has no verdict for, or whose "
+                            "function changed since")  # fmt: skip
     sub.add_parser("report", help="write the score table of docs/testing.md")
     p_s = sub.add_parser("sample", help="seeded CI sample; exit 1 on an undocumented survivor")
     p_s.add_argument("--seed", type=int, default=None)
@@ -602,7 +690,10 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             mod = known[name]
             print(f"mutate: {name} ...", flush=True)
-            res = run_python(mod, args.jobs) if mod.kind == "py" else run_c(mod)
+            prior = load_results().get(name) if args.resume else None
+            if args.resume and (mod.kind != "py" or prior is None):
+                ap.error(f"--resume: no recorded Python module run {name!r} in docs/mutation/")
+            res = run_python(mod, args.jobs, prior) if mod.kind == "py" else run_c(mod)
             save_result(res)
             k, e, n, surv = score(res, equivalents())
             print(
@@ -616,7 +707,7 @@ def main(argv: list[str] | None = None) -> int:
         mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
         if mod is None:
             ap.error(f"unknown Python module {args.module!r}")
-        save_result(collect_python(mod))
+        save_result(collect_python(mod, load_results().get(args.module)))
         return write_report()
     if args.cmd == "rerun":
         mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
