@@ -82,7 +82,7 @@ def bare_loop(channel: str, steps: int, bus_server: object | None = None) -> flo
     import numpy as np
 
     exe = _echo_exe()
-    opts: dict[str, object] = {"interface": "socketcand", **bus_server.bus_options} if bus_server else {}  # type: ignore[attr-defined]
+    opts: dict[str, object] = {"interface": "socketcand", **bus_server.bus_options()} if bus_server else {}  # type: ignore[attr-defined]
     if bus_server is not None:
         from twmr.hil.firmware import FirmwareProcess
 

@@ -153,3 +153,15 @@ def test_auto_splits_the_runs_it_can_on_a_kernel_without_can(extra: list[str], w
         cli.main(argv)
     assert e.value.code == where
 
+
+
+def test_the_guests_bus_connections_are_counted_and_a_wrong_one_is_refused() -> None:
+    from twmr.hil import vm as vm
+    from twmr.hil.remote import BUS_CONNECTIONS, BusGuest
+
+    ports = tuple(vm.SerialPort("127.0.0.1", 40000 + i, f"twmr.bus{i}") for i in range(BUS_CONNECTIONS))
+    g = BusGuest(None, ports, None, None, None)  # type: ignore[arg-type]  # no guest: the options alone
+    assert [g.bus_options(i)["port"] for i in range(BUS_CONNECTIONS)] == [40000, 40001]
+    assert g.bus_options() == {"host": "127.0.0.1", "port": 40000, "tcp_tune": True}
+    with pytest.raises(ValueError, match="serves 2 bus connections"):
+        g.bus_options(2)

@@ -324,6 +324,44 @@ def test_forwards_to_two_guest_addresses_are_refused(tmp_path: Path) -> None:
     assert r.returncode == 125 and "one guest address" in r.stderr and argv == []
 
 
+def test_serial_gives_the_guest_named_virtio_ports_with_tcp_host_ends(tmp_path: Path) -> None:
+    r, argv, results = _launch_with_fake_vng(
+        tmp_path, "--serial", "127.0.0.1:8766-twmr.bus0", "--serial=127.0.0.1:8767-twmr.bus1"
+    )
+    assert r.returncode == 125, r.stderr  # the fake vng booted nothing
+    qemu = next(a for a in argv if a.startswith("--qemu-opts="))
+    assert qemu.count("-device virtio-serial-pci") == 1
+    for i, (port, name) in enumerate([(8766, "twmr.bus0"), (8767, "twmr.bus1")]):
+        assert (f" -chardev socket,id=twmrser{i},host=127.0.0.1,port={port},server=on,wait=off,nodelay=on"
+                f" -device virtserialport,chardev=twmrser{i},name={name}") in qemu  # fmt: skip
+    assert (results / "serial").read_text().split() == ["twmr.bus0", "twmr.bus1"]  # the guest stage waits for them
+    assert "-netdev" not in qemu  # ports, not a network
+
+
+def test_start_in_guest_passes_each_serial_port(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[list[str]] = []
+    monkeypatch.setattr(vm.subprocess, "Popen", lambda cmd, **kw: calls.append(cmd))
+    p = vm.SerialPort("127.0.0.1", 8766, "twmr.bus0")
+    vm.start_in_guest(["true"], serials=[p])
+    cmd = calls[0]
+    i = cmd.index("--serial")
+    assert cmd[i + 1] == "127.0.0.1:8766-twmr.bus0" == p.spec and cmd.index("--") > i + 1
+
+
+@pytest.mark.parametrize("opts, why", [
+    (["--serial", "127.0.0.1:8766"], "--serial wants"),
+    (["--serial", "localhost:8766-twmr.bus0"], "--serial wants"),  # QEMU takes no names
+    (["--serial", "127.0.0.1:0-twmr.bus0"], "--serial wants"),
+    (["--serial", "127.0.0.1:8766-bus,id=x"], "--serial wants"),  # would inject QEMU options
+    (["--serial", "127.0.0.1:8766-a b"], "--serial wants"),
+    (["--serial", "127.0.0.1:1-bus", "--serial", "127.0.0.1:2-bus"], "given twice"),
+])  # fmt: skip
+def test_a_bad_serial_is_a_usage_error_before_any_boot(tmp_path: Path, opts: list[str], why: str) -> None:
+    r, argv, _ = _launch_with_fake_vng(tmp_path, *opts)
+    assert r.returncode == 125 and why in r.stderr, r.stderr
+    assert argv == []  # vng never ran
+
+
 # ------------------------------------------------------------ a real guest --
 
 _GUEST_PROBE = textwrap.dedent(

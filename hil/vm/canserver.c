@@ -1,7 +1,7 @@
 /* canserver: one SocketCAN interface served over TCP in socketcand's raw mode, for python-can's
  * `socketcand` interface (can.interfaces.socketcand) on another machine.
  *
- *   canserver [--bind ADDR] [--port PORT] [--once]
+ *   canserver [--bind ADDR] [--port PORT] [--once] [--serial NAME]...
  *
  * Why it exists: the vcan bus lives in a guest kernel (this machine's kernel has no CAN), and Python
  * runs 8-10x slower there under TCG; with this server the HIL loop runs on the host and only the bus
@@ -17,10 +17,18 @@
  * each with its own raw CAN socket, so each receives the others' frames but not its own, as local
  * SocketCAN sockets do; --once exits when the last client has left. A malformed command gets `< error ... >` and is
  * skipped; the connection stays up.
+ *
+ * --serial NAME serves the same protocol on the virtio-serial port NAME (QEMU's virtserialport, whose host side
+ * is a TCP socket QEMU listens on): the guest's TCP/IP stack and QEMU's user-mode network are then off the
+ * path, a third of the guest's time per HIL step under TCG (perf, December 2026). A port is one client slot
+ * for good: the host connects (greeted with `< hi >`), leaves (its CAN socket closed), connects again. With
+ * --serial and no --port there is no TCP listener.
  */
 #define _GNU_SOURCE
 #include <arpa/inet.h>
+#include <dirent.h>
 #include <errno.h>
+#include <fcntl.h>
 #include <linux/can.h>
 #include <linux/can/raw.h>
 #include <net/if.h>
@@ -154,9 +162,23 @@ static int send_command(int can, const char *args)
     return w == (ssize_t)sizeof f ? 0 : -1;
 }
 
-/* One client: its TCP connection, its own raw CAN socket once opened, its unparsed input. */
+/* How often a virtio port nobody is connected to is looked at (its poll says only POLLHUP until then). */
+enum {
+    PORT_LOOK_MS = 20
+};
+
+/* A virtio port's host side: not connected, connected (greeted), or failed (its input ignored until it leaves). */
+enum port_state {
+    PORT_WAIT,
+    PORT_LIVE,
+    PORT_FAILED
+};
+
+/* One client: its TCP connection or virtio port, its own raw CAN socket once opened, its unparsed input. */
 struct client {
-    int tcp;
+    int tcp; /* the connection or the port's device; -1: a free TCP slot */
+    int is_port;
+    enum port_state port;
     int can;
     int raw;
     size_t have;    /* bytes of buf not yet parsed */
@@ -167,20 +189,44 @@ struct client {
 
 static struct client clients[MAX_CLIENTS];
 
+static void reset(struct client *c)
+{
+    c->can = -1;
+    c->raw = 0;
+    c->have = c->pending = 0;
+}
+
+/* The end of a client: its connection closed; a port stays open for the next host connection (and ignores
+ * what the host still sends until it leaves). */
 static void drop(struct client *c)
 {
     if (c->can >= 0)
         close(c->can);
+    c->can = -1;
+    if (c->is_port) {
+        c->port = c->port == PORT_LIVE ? PORT_FAILED : c->port;
+        return;
+    }
     close(c->tcp);
     c->tcp = -1;
-    c->can = -1;
+}
+
+/* Write or read a client's connection (a socket: send/recv, so a peer gone is EPIPE, never SIGPIPE). */
+static ssize_t put(struct client *c, const char *s, size_t n)
+{
+    return c->is_port ? write(c->tcp, s, n) : send(c->tcp, s, n, MSG_NOSIGNAL | MSG_DONTWAIT);
+}
+
+static ssize_t get(struct client *c, char *s, size_t n)
+{
+    return c->is_port ? read(c->tcp, s, n) : recv(c->tcp, s, n, 0);
 }
 
 /* Send what the socket takes now of c's queued frames (non-blocking); -1 when the connection is gone. */
 static int flush(struct client *c)
 {
     while (c->pending > 0) {
-        ssize_t w = send(c->tcp, c->out, c->pending, MSG_NOSIGNAL | MSG_DONTWAIT);
+        ssize_t w = put(c, c->out, c->pending);
         if (w < 0)
             return (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR) ? 0 : -1;
         memmove(c->out, c->out + w, c->pending - (size_t)w);
@@ -259,24 +305,57 @@ static int commands(struct client *c)
     return 0;
 }
 
-/* Serve the listening socket and every client until --once's client leaves (or forever). */
+/* A port whose host side left: its CAN socket closed; it waits for the next connection. */
+static void port_hangup(struct client *c)
+{
+    if (c->can >= 0)
+        close(c->can);
+    reset(c);
+    c->port = PORT_WAIT;
+}
+
+/* A port not (yet) live: is its host side there now? A new connection is greeted (what an earlier one left
+ * unread is dropped first); a failed one is drained until it leaves. 1 when it is live now. */
+static int port_look(struct client *c)
+{
+    struct pollfd p = {c->tcp, POLLOUT, 0};
+    if (poll(&p, 1, 0) < 0 || (p.revents & POLLHUP)) {
+        if (c->port != PORT_WAIT)
+            port_hangup(c);
+        return 0;
+    }
+    char sink[512];
+    while (read(c->tcp, sink, sizeof sink) > 0)
+        ;
+    if (c->port == PORT_FAILED)
+        return 0;
+    reset(c);
+    c->port = PORT_LIVE;
+    if (reply(c, "< hi >") < 0)
+        drop(c);
+    return c->port == PORT_LIVE;
+}
+
+/* Serve the listening socket (if any) and every client until --once's client leaves (or forever). */
 static int serve(int listener, int once)
 {
-    for (size_t i = 0; i < MAX_CLIENTS; i++)
-        clients[i].tcp = clients[i].can = -1;
     int served = 0;
     for (;;) {
         struct pollfd fds[1 + 2 * MAX_CLIENTS];
         struct client *owner[1 + 2 * MAX_CLIENTS];
         nfds_t n = 0;
-        fds[n] = (struct pollfd){listener, POLLIN, 0};
+        fds[n] = (struct pollfd){listener, POLLIN, 0}; /* poll skips a negative fd: no listener */
         owner[n++] = NULL;
-        int live = 0;
+        int live = 0, looking = 0;
         for (size_t i = 0; i < MAX_CLIENTS; i++) {
             struct client *c = &clients[i];
             if (c->tcp < 0)
                 continue;
-            live++;
+            if (c->is_port && c->port != PORT_LIVE && !port_look(c)) {
+                looking = 1;
+                continue;
+            }
+            live += !c->is_port;
             fds[n] = (struct pollfd){c->tcp, (short)(POLLIN | (c->pending > 0 ? POLLOUT : 0)), 0};
             owner[n++] = c;
             if (c->can >= 0 && c->raw) {
@@ -286,14 +365,14 @@ static int serve(int listener, int once)
         }
         if (once && served && live == 0)
             return 0;
-        if (poll(fds, n, -1) < 0) {
+        if (poll(fds, n, looking ? PORT_LOOK_MS : -1) < 0) {
             if (errno == EINTR)
                 continue;
             return 1;
         }
         for (nfds_t k = 1; k < n; k++) {
             struct client *c = owner[k];
-            if (c->tcp < 0)
+            if (c->tcp < 0 || (c->is_port && c->port != PORT_LIVE))
                 continue;
             if (fds[k].fd == c->can) {
                 struct can_frame f;
@@ -307,13 +386,23 @@ static int serve(int listener, int once)
                     drop(c);
                 continue;
             }
+            if (c->is_port && (fds[k].revents & POLLHUP)) {
+                port_hangup(c);
+                continue;
+            }
             if ((fds[k].revents & POLLOUT) && flush(c) < 0) {
                 drop(c);
                 continue;
             }
             if (!(fds[k].revents & (POLLIN | POLLHUP | POLLERR)))
                 continue;
-            ssize_t r = recv(c->tcp, c->buf + c->have, sizeof c->buf - 1 - c->have, 0);
+            ssize_t r = get(c, c->buf + c->have, sizeof c->buf - 1 - c->have);
+            if (r < 0 && c->is_port && (errno == EAGAIN || errno == EINTR))
+                continue;
+            if (r == 0 && c->is_port) {
+                port_hangup(c);
+                continue;
+            }
             if (r <= 0) {
                 drop(c);
                 continue;
@@ -326,7 +415,7 @@ static int serve(int listener, int once)
             if (commands(c) < 0)
                 drop(c);
         }
-        if (fds[0].revents & POLLIN) {
+        if (listener >= 0 && (fds[0].revents & POLLIN)) {
             int t = accept(listener, NULL, NULL);
             if (t < 0)
                 continue;
@@ -342,9 +431,7 @@ static int serve(int listener, int once)
             int one = 1;
             setsockopt(t, IPPROTO_TCP, TCP_NODELAY, &one, sizeof one);
             slot->tcp = t;
-            slot->can = -1;
-            slot->raw = 0;
-            slot->have = slot->pending = 0;
+            reset(slot);
             served = 1;
             if (reply(slot, "< hi >") < 0)
                 drop(slot);
@@ -352,41 +439,93 @@ static int serve(int listener, int once)
     }
 }
 
+/* The device of the virtio-serial port called name (/sys/class/virtio-ports/vportNpM/name), opened; -1 if none. */
+static int open_port(const char *name)
+{
+    DIR *d = opendir("/sys/class/virtio-ports");
+    if (d == NULL)
+        return -1;
+    int fd = -1;
+    struct dirent *e;
+    while (fd < 0 && (e = readdir(d)) != NULL) {
+        if (e->d_name[0] == '.' || strlen(e->d_name) > 64)
+            continue;
+        char path[128], got[128];
+        snprintf(path, sizeof path, "/sys/class/virtio-ports/%s/name", e->d_name);
+        FILE *f = fopen(path, "r");
+        if (f == NULL)
+            continue;
+        int ok = fgets(got, sizeof got, f) != NULL;
+        fclose(f);
+        got[strcspn(got, "\n")] = '\0';
+        if (ok && strcmp(got, name) == 0) {
+            snprintf(path, sizeof path, "/dev/%s", e->d_name);
+            fd = open(path, O_RDWR | O_NONBLOCK | O_CLOEXEC);
+        }
+    }
+    closedir(d);
+    return fd;
+}
+
 int main(int argc, char **argv)
 {
     const char *bind_addr = "0.0.0.0";
     long port = 29536; /* socketcand's default */
-    int once = 0;
+    int once = 0, port_given = 0;
+    size_t nports = 0;
+    for (size_t i = 0; i < MAX_CLIENTS; i++)
+        clients[i].tcp = clients[i].can = -1;
     for (int i = 1; i < argc; i++) {
         if (strcmp(argv[i], "--bind") == 0 && i + 1 < argc) {
             bind_addr = argv[++i];
         } else if (strcmp(argv[i], "--port") == 0 && i + 1 < argc) {
             char *end;
             port = strtol(argv[++i], &end, 10);
+            port_given = 1;
             if (*end != '\0' || port < 1 || port > 65535) {
                 fprintf(stderr, "canserver: --port wants 1-65535, got '%s'\n", argv[i]);
                 return 2;
             }
         } else if (strcmp(argv[i], "--once") == 0) {
             once = 1;
+        } else if (strcmp(argv[i], "--serial") == 0 && i + 1 < argc) {
+            const char *name = argv[++i];
+            if (nports == MAX_CLIENTS - 1) {
+                fprintf(stderr, "canserver: at most %d --serial ports\n", MAX_CLIENTS - 1);
+                return 2;
+            }
+            int fd = open_port(name);
+            if (fd < 0) {
+                fprintf(stderr, "canserver: no virtio-serial port named '%s' (is virtio_console loaded?)\n", name);
+                return 1;
+            }
+            struct client *c = &clients[nports++];
+            c->tcp = fd;
+            c->is_port = 1;
+            c->port = PORT_WAIT;
+            reset(c);
         } else {
-            fprintf(stderr, "usage: canserver [--bind ADDR] [--port PORT] [--once]\n");
+            fprintf(stderr, "usage: canserver [--bind ADDR] [--port PORT] [--once] [--serial NAME]...\n");
             return 2;
         }
     }
-    int s = socket(AF_INET, SOCK_STREAM, 0), one = 1;
-    struct sockaddr_in a;
-    memset(&a, 0, sizeof a);
-    a.sin_family = AF_INET;
-    a.sin_port = htons((uint16_t)port);
-    if (s < 0 || inet_pton(AF_INET, bind_addr, &a.sin_addr) != 1) {
-        fprintf(stderr, "canserver: bad --bind address '%s'\n", bind_addr);
-        return 2;
-    }
-    setsockopt(s, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
-    if (bind(s, (struct sockaddr *)&a, sizeof a) < 0 || listen(s, 1) < 0) {
-        fprintf(stderr, "canserver: cannot listen on %s:%ld: %s\n", bind_addr, port, strerror(errno));
-        return 1;
+    int s = -1;
+    if (port_given || nports == 0) {
+        int one = 1;
+        s = socket(AF_INET, SOCK_STREAM, 0);
+        struct sockaddr_in a;
+        memset(&a, 0, sizeof a);
+        a.sin_family = AF_INET;
+        a.sin_port = htons((uint16_t)port);
+        if (s < 0 || inet_pton(AF_INET, bind_addr, &a.sin_addr) != 1) {
+            fprintf(stderr, "canserver: bad --bind address '%s'\n", bind_addr);
+            return 2;
+        }
+        setsockopt(s, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+        if (bind(s, (struct sockaddr *)&a, sizeof a) < 0 || listen(s, 1) < 0) {
+            fprintf(stderr, "canserver: cannot listen on %s:%ld: %s\n", bind_addr, port, strerror(errno));
+            return 1;
+        }
     }
     printf("ready\n");
     fflush(stdout);

@@ -5,6 +5,7 @@
 #   run-in-guest.sh [--rwdir DIR]... [--overlay DIR]... [--memory 1G]
 #                   [--cpus 1] [--timeout 600] [--results DIR] [--keep]
 #                   [--hostfwd HOSTADDR:HOSTPORT-GUESTADDR:GUESTPORT]...
+#                   [--serial HOSTADDR:HOSTPORT-NAME]...
 #                   [--show-console] [--verbose] -- CMD...
 #
 # One vCPU by default: under TCG a second one mostly competes with QEMU's
@@ -30,6 +31,12 @@
 # is its usual guest address), and no route out: the network is restricted
 # (restrict=on), so the guest reaches nothing and only the forwarded ports
 # reach it. Without --hostfwd the guest has no network at all.
+#
+# --serial gives the guest a virtio-serial port named NAME whose other end is
+# a TCP socket QEMU listens on at HOSTADDR:HOSTPORT here (one connection at a
+# time); in the guest it is /sys/class/virtio-ports/*/name == NAME, device
+# /dev/vportNpM. No network stack on either side: a byte stream between a
+# host client and a guest program (hil/vm/canserver --serial NAME).
 #
 # Exit status: CMD's exit status, or 125 when the guest did not report one
 # (boot failure, timeout, vcan setup failure, bad usage); 128+N on signal N.
@@ -82,6 +89,14 @@ if [[ "${1:-}" == "--in-guest" ]]; then
         ip addr add "$addr/24" dev "$nic" >&3 2>&1 || fail_setup "ip addr add $addr/24 dev $nic failed"
         ip link set up "$nic" >&3 2>&1 || fail_setup "ip link set up $nic failed"
         printf 'network: %s %s/24 (forwarded ports only)\n' "$nic" "$addr" >&3
+    fi
+    if [[ -s "$res/serial" ]]; then
+        modprobe virtio_console >&3 2>&1 || fail_setup "modprobe virtio_console failed (kernel $(uname -r))"
+        for _ in $(seq 50); do
+            [[ "$(cat /sys/class/virtio-ports/*/name 2>/dev/null | wc -l)" -ge "$(wc -l <"$res/serial")" ]] && break
+            sleep 0.1
+        done
+        printf 'serial ports: %s\n' "$(cat /sys/class/virtio-ports/*/name 2>/dev/null | tr '\n' ' ')" >&3
     fi
     # Fast file system: vng's root is 9p without caching, so every stat/open/
     # read is a round trip to QEMU, which makes Python imports crawl. The host
@@ -152,6 +167,7 @@ usage() {
 rwdirs=()
 overlays=()
 hostfwds=()
+serials=()
 memory="1G"
 cpus="1"
 timeout_s="600"
@@ -175,6 +191,8 @@ while [[ $# -gt 0 ]]; do
         --results=*) results="${1#*=}"; shift ;;
         --hostfwd) [[ $# -ge 2 ]] || usage; hostfwds+=("$2"); shift 2 ;;
         --hostfwd=*) hostfwds+=("${1#*=}"); shift ;;
+        --serial) [[ $# -ge 2 ]] || usage; serials+=("$2"); shift 2 ;;
+        --serial=*) serials+=("${1#*=}"); shift ;;
         --keep) keep=1; shift ;;
         --show-console) show_console=1; shift ;;
         --verbose|-v) verbose=1; shift ;;
@@ -199,6 +217,15 @@ for f in "${hostfwds[@]}"; do
         || die "--hostfwd: the guest address must be a free address of QEMU's user network 10.0.2.0/24 (e.g. 10.0.2.15), got '$g'"
     [[ -z "$guest_addr" || "$guest_addr" == "$g" ]] || die "--hostfwd: one guest address for all forwards, got $guest_addr and $g"
     guest_addr="$g"
+done
+# --serial: an IPv4 address and port here, a port name of letters, digits, '.', '_' and '-', each once.
+serial_names=" "
+for f in "${serials[@]}"; do
+    [[ "$f" =~ ^($ipv4):$port_re-([A-Za-z0-9._-]{1,60})$ ]] \
+        || die "--serial wants HOSTADDR:HOSTPORT-NAME (an IPv4 address, a port 1-65535, a name of letters, digits, '.', '_', '-'), got '$f'"
+    n="${f#*-}"
+    [[ "$serial_names" != *" $n "* ]] || die "--serial: the port name $n is given twice"
+    serial_names+="$n "
 done
 
 # ---- kernel
@@ -242,7 +269,7 @@ if [[ -n "$results" ]]; then
     mkdir -p -- "$results"
     results="$(cd -- "$results" && pwd)"
     rm -f -- "$results/rc" "$results/rc.tmp" "$results/setup-failed" "$results/setup.log" \
-        "$results/stdout" "$results/stderr" "$results/timing" "$results/net"
+        "$results/stdout" "$results/stderr" "$results/timing" "$results/net" "$results/serial"
     keep=1
 else
     results="$(mktemp -d "${TMPDIR:-/tmp}/twmr-vm.XXXXXX")"
@@ -282,6 +309,7 @@ if [[ "${TWMR_VM_FASTFS:-1}" == 0 ]]; then echo 0; else echo 1; fi >"$results/fa
 # The forwarded ports' NIC: a fixed, locally administered MAC by which the guest stage finds it.
 net_mac="52:54:00:74:77:01"
 if [[ -n "$guest_addr" ]]; then printf '%s %s\n' "$net_mac" "$guest_addr" >"$results/net"; fi
+for f in "${serials[@]}"; do printf '%s\n' "${f#*-}"; done >"$results/serial"
 
 # ---- boot
 vng_args=(--run "$vmlinuz" --disable-kvm --force-9p --memory "$memory" --verbose)
@@ -297,6 +325,16 @@ if [[ -n "$guest_addr" ]]; then
     netdev="user,id=twmrnet,restrict=on"
     for f in "${hostfwds[@]}"; do netdev+=",hostfwd=tcp:$f"; done
     qemu_opts+=" -netdev $netdev -device virtio-net-pci,netdev=twmrnet,mac=$net_mac"
+fi
+if [[ ${#serials[@]} -gt 0 ]]; then
+    qemu_opts+=" -device virtio-serial-pci"
+    i=0
+    for f in "${serials[@]}"; do
+        hp="${f%%-*}"
+        qemu_opts+=" -chardev socket,id=twmrser$i,host=${hp%:*},port=${hp##*:},server=on,wait=off,nodelay=on"
+        qemu_opts+=" -device virtserialport,chardev=twmrser$i,name=${f#*-}"
+        i=$((i + 1))
+    done
 fi
 vng_args+=(--qemu-opts="$qemu_opts")
 

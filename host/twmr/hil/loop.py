@@ -1084,13 +1084,13 @@ def run_hil(
             raise UsageError("--sample and --faults cannot be combined")
         pl, scen, imu_bias = load_sample(sample, pl, scen)
     fw = firmware_process(firmware, channel, mode, df.ts_s) if isinstance(firmware, Path) else firmware
-    bus_options = None
+    bus_options = rogue_options = None  # the guest's bus connections: the loop's, its fault layer's forger
     if bus_server is not None:
         from twmr.hil.remote import split_refusal
 
         if (why := split_refusal(df.bus.profile, mode)) is not None:
             raise UsageError(why)
-        interface, bus_options = "socketcand", bus_server.bus_options
+        interface, bus_options, rogue_options = "socketcand", bus_server.bus_options(0), bus_server.bus_options(1)
         if isinstance(fw, FirmwareProcess):
             fw = bus_server.firmware(fw)
     policy = Policy(on_fault=on_fault or ("stop" if spec is not None else "continue"),
@@ -1127,7 +1127,7 @@ def run_hil(
     hl: HilLoop | None = None
     try:
         if spec is not None:
-            rogue = open_transport(interface, channel, log, fast=fast, options=bus_options)
+            rogue = open_transport(interface, channel, log, fast=fast, options=rogue_options)
             holder: list[HilLoop] = []
             bus = FaultLayer(bus, spec, seed=seed, clock=lambda: holder[0].t_now, rogue=rogue,
                              events_path=events_path)  # fmt: skip

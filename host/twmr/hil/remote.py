@@ -1,12 +1,15 @@
 """The bus and the firmware in the vcan guest, the loop here: a HIL run split across two kernels.
 
 This machine's kernel has no CAN, so vcan lives in a guest kernel (QEMU, TCG), where Python runs 8-10x
-slower than here. ``BusGuest`` boots that guest with two forwarded ports and runs there only what needs
-its kernel: the bus (``hil/vm/canserver``, vcan0 served in socketcand's raw mode) and the firmware (the
-agent below starts, watches and stops it). The loop, the plant and the oracle stay here, at native speed,
-and reach the bus through python-can's own ``socketcand`` interface: the same arrangement as a bench PC
-driving a board through a networked CAN adapter (socketcand on a Raspberry Pi), so the same client
-drives a real remote bus.
+slower than here. ``BusGuest`` boots that guest and runs there only what needs its kernel: the bus
+(``hil/vm/canserver``, vcan0 served in socketcand's raw mode) and the firmware (the agent below starts,
+watches and stops it). The loop, the plant and the oracle stay here, at native speed, and reach the bus
+through python-can's own ``socketcand`` interface: the same arrangement as a bench PC driving a board
+through a networked CAN adapter (socketcand on a Raspberry Pi), so the same client drives a real remote
+bus. Here the bus's connections are virtio-serial ports whose host ends are TCP sockets QEMU listens on
+(``vm.SerialPort``): no TCP/IP stack in the guest on the step's path (a third of the guest's time per step
+under TCG over QEMU's user-mode network; 1.2-1.3x the steps per second without it, docs/benchmarks.md). The
+agent, off that path, keeps a forwarded TCP port.
 
     with BusGuest.boot() as guest:
         res = run_hil("case3-matched", bus_server=guest)
@@ -39,9 +42,10 @@ from twmr.hil import vm as vm
 from twmr.hil.firmware import ExitSummary, FirmwareProcess, stderr_tail
 
 CANSERVER = REPO_ROOT / "build" / "canserver"
-#: The guest's ports (forwarded from free host ports): socketcand's default, and the next one for the agent.
-BUS_PORT = 29536
+#: The agent's port in the guest (forwarded from a free host port).
 AGENT_PORT = 29537
+#: The guest's bus connections (virtio-serial ports, one client each): the loop's, and its fault layer's forger.
+BUS_CONNECTIONS = 2
 #: How long the guest may take to boot and start both servers (TCG boot ~15-50 s, the agent's imports).
 BOOT_TIMEOUT_S = 240.0
 _POLL_S = 0.05  # the agent's check for a firmware that ended on its own
@@ -159,9 +163,10 @@ class _Lines:
 
 
 class BusGuest:
-    """A vcan guest serving vcan0 (``canserver``) and a firmware agent on forwarded ports of this machine."""
+    """A vcan guest serving vcan0 (``canserver``) on virtio-serial ports and a firmware agent on a forwarded port
+    of this machine."""
 
-    def __init__(self, proc: subprocess.Popen[str], bus: vm.PortForward, agent: vm.PortForward,
+    def __init__(self, proc: subprocess.Popen[str], bus: tuple[vm.SerialPort, ...], agent: vm.PortForward,
                  conn: _Lines, tmp: tempfile.TemporaryDirectory[str]) -> None:  # fmt: skip
         self.proc = proc
         self.bus = bus
@@ -169,10 +174,15 @@ class BusGuest:
         self.conn = conn
         self._tmp = tmp
 
-    @property
-    def bus_options(self) -> dict[str, Any]:
-        """python-can's ``socketcand`` bus options (``can.Bus(interface="socketcand", **bus_options)``)."""
-        return {"host": self.bus.host_addr, "port": self.bus.host_port, "tcp_tune": True}
+    def bus_options(self, connection: int = 0) -> dict[str, Any]:
+        """python-can's ``socketcand`` bus options of the guest's bus connection ``connection`` (0: the loop's,
+        1: its fault layer's forger; each takes one client at a time): ``can.Bus(interface="socketcand",
+        **bus_options(i))``."""
+        if not 0 <= connection < len(self.bus):
+            raise ValueError(f"the vcan guest serves {len(self.bus)} bus connections (0-{len(self.bus) - 1}), "
+                             f"not {connection}")  # fmt: skip
+        p = self.bus[connection]
+        return {"host": p.host_addr, "port": p.host_port, "tcp_tune": True}
 
     def firmware(self, local: FirmwareProcess) -> RemoteFirmware:
         """``local`` (as the loop would start it here) started in the guest instead."""
@@ -184,21 +194,22 @@ class BusGuest:
         exe = canserver()
         try:
             vm.ensure_installed()
-            bus = vm.forward_port("127.0.0.1", 0)
+            bus = tuple(vm.SerialPort("127.0.0.1", vm.check_listen("127.0.0.1", 0), f"twmr.bus{i}")
+                        for i in range(BUS_CONNECTIONS))  # fmt: skip
             agent = vm.forward_port("127.0.0.1", 0)
         except (vm.VmError, ValueError) as exc:
             raise HilError(f"cannot prepare the vcan guest: {exc}") from exc
-        bus = vm.PortForward(bus.host_addr, bus.host_port, BUS_PORT)
         agent = vm.PortForward(agent.host_addr, agent.host_port, AGENT_PORT)
         tmp = tempfile.TemporaryDirectory(prefix="twmr-busguest-")
-        argv = [sys.executable, "-m", "twmr.hil.remote", "--canserver", str(exe),
-                "--bus-port", str(BUS_PORT), "--agent-port", str(AGENT_PORT)]  # fmt: skip
+        argv = [sys.executable, "-m", "twmr.hil.remote", "--canserver", str(exe), "--agent-port", str(AGENT_PORT)]
+        for p in bus:
+            argv += ["--serial", p.name]
         if progress:
             print(f"twmr: booting the vcan guest for the bus and the firmware ({_boot_estimate()}); "
                   "the loop runs here", file=sys.stderr)  # fmt: skip
         t0 = time.monotonic()
         proc = vm.start_in_guest(argv, rwdirs=[Path(tmp.name)], timeout_s=timeout_s, cpus=cpus,
-                                 forwards=(bus, agent))  # fmt: skip
+                                 forwards=(agent,), serials=bus)  # fmt: skip
         try:
             conn = _connect_agent(agent, proc, t0 + BOOT_TIMEOUT_S)
         except BaseException:  # a failed boot, or Ctrl-C while it boots: stop the guest now
@@ -206,7 +217,7 @@ class BusGuest:
             tmp.cleanup()
             raise
         if progress:
-            print(f"twmr: the vcan guest serves vcan0 on {bus.host_addr}:{bus.host_port} "
+            print(f"twmr: the vcan guest serves vcan0 on {bus[0].host_addr}:{bus[0].host_port} "
                   f"(booted in {time.monotonic() - t0:.0f} s)", file=sys.stderr)  # fmt: skip
         return cls(proc, bus, agent, conn, tmp)
 
@@ -312,13 +323,14 @@ def serve_agent(srv: socket.socket) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """In the guest: start canserver on vcan0's port, then serve the agent until the host says shutdown."""
+    """In the guest: start canserver on vcan0's serial ports, then serve the agent until the host says shutdown."""
     ap = argparse.ArgumentParser(prog="python -m twmr.hil.remote", description=main.__doc__)
     ap.add_argument("--canserver", type=Path, required=True)
-    ap.add_argument("--bus-port", type=int, default=BUS_PORT)
+    ap.add_argument("--serial", action="append", required=True, help="a virtio-serial port canserver serves")
     ap.add_argument("--agent-port", type=int, default=AGENT_PORT)
     a = ap.parse_args(argv)
-    server = subprocess.Popen([str(a.canserver), "--port", str(a.bus_port)], stdout=subprocess.PIPE, text=True)
+    ports = [x for name in a.serial for x in ("--serial", name)]
+    server = subprocess.Popen([str(a.canserver), *ports], stdout=subprocess.PIPE, text=True)
     assert server.stdout is not None
     if server.stdout.readline().strip() != "ready":
         print("canserver did not start", file=sys.stderr)

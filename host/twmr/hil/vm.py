@@ -141,6 +141,22 @@ class PortForward:
         return f"{self.host_addr}:{self.host_port}-{GUEST_NET_ADDR}:{self.guest_port}"
 
 
+@dataclass(frozen=True)
+class SerialPort:
+    """A virtio-serial port of the guest named ``name`` whose host end is a TCP socket QEMU listens on at
+    ``host_addr:host_port`` (one connection at a time; run-in-guest.sh ``--serial``). No network stack on
+    either side: under TCG a third of the guest's time per HIL step was its TCP/IP stack (docs/benchmarks.md)."""
+
+    host_addr: str
+    host_port: int
+    name: str
+
+    @property
+    def spec(self) -> str:
+        """The ``--serial`` argument of run-in-guest.sh."""
+        return f"{self.host_addr}:{self.host_port}-{self.name}"
+
+
 def check_listen(addr: str, port: int) -> int:
     """Check that a TCP server can listen on ``addr:port`` here (a free port, a local address); return the
     port (``port`` 0: a free one, picked now). Raises ``ValueError`` saying why not.
@@ -209,7 +225,7 @@ def _tail(text: str, n: int = 30) -> str:
 
 
 def _guest_command(rwdirs: Sequence[Path], timeout_s: float, memory: str, cpus: int | None,
-                   forwards: Sequence[PortForward]) -> list[str]:  # fmt: skip
+                   forwards: Sequence[PortForward], serials: Sequence[SerialPort] = ()) -> list[str]:  # fmt: skip
     """run-in-guest.sh's command line, up to its ``--``."""
     if timeout_s <= 0:
         raise ValueError("run_in_guest: timeout_s must be positive")
@@ -221,18 +237,21 @@ def _guest_command(rwdirs: Sequence[Path], timeout_s: float, memory: str, cpus: 
         cmd += ["--cpus", str(cpus)]
     for f in forwards:
         cmd += ["--hostfwd", f.spec]
+    for p in serials:
+        cmd += ["--serial", p.spec]
     return cmd
 
 
 def start_in_guest(argv: Sequence[str], rwdirs: Sequence[Path] = (), timeout_s: float = 600.0, *,
                    memory: str = "1G", cpus: int | None = None, env: Mapping[str, str] | None = None,
-                   forwards: Sequence[PortForward] = ()) -> subprocess.Popen[str]:  # fmt: skip
+                   forwards: Sequence[PortForward] = (),
+                   serials: Sequence[SerialPort] = ()) -> subprocess.Popen[str]:  # fmt: skip
     """Start ``argv`` in a fresh guest as ``run_in_guest`` does, and return at once: the guest boots while
     the caller goes on (``twmr.hil.remote`` serves the guest's bus and firmware to a loop here). The
     process's stdout and stderr are pipes; the caller waits for it, or terminates it."""
     if not argv:
         raise ValueError("start_in_guest: empty argv")
-    cmd = [*_guest_command(rwdirs, timeout_s, memory, cpus, forwards), "--", *argv]
+    cmd = [*_guest_command(rwdirs, timeout_s, memory, cpus, forwards, serials), "--", *argv]
     return subprocess.Popen(cmd, env=_vm_env(env), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
 
