@@ -57,27 +57,29 @@ def test_a_split_run_matches_every_frame_and_the_sampled_simulation(guest: BusGu
     assert replay(log).mismatches == 0
 
 
-def test_the_bus_connections_greet_every_client_and_carry_frames_between_them(guest: BusGuest) -> None:
+def test_the_bus_connections_greet_every_client_and_the_forgers_frames_reach_the_loop(guest: BusGuest) -> None:
     # Each connection is a virtio-serial port whose host end takes one client at a time: a client that leaves
-    # frees it for the next (greeted again, its CAN socket a new one); the two hear each other, not themselves.
+    # frees it for the next (greeted again, its CAN socket a new one). The loop's connection hears the forger's
+    # frames; the forger's is given none (it only sends); neither hears its own.
     import can
 
     def bus(i: int) -> can.BusABC:
         return can.Bus(interface="socketcand", channel="vcan0", **guest.bus_options(i))
 
     for _ in range(2):  # the second time round: both ports after their first client left
-        a, b = bus(0), bus(1)
+        loop, forger = bus(0), bus(1)
         try:
-            a.send(can.Message(arbitration_id=0x321, data=b"\x01\x02", is_extended_id=False))
-            m = b.recv(5.0)
-            assert m is not None and (m.arbitration_id, bytes(m.data)) == (0x321, b"\x01\x02")
-            b.send(can.Message(arbitration_id=0x12345678, data=b"", is_extended_id=True))
-            m = a.recv(5.0)
-            assert m is not None and (m.arbitration_id, m.is_extended_id, bytes(m.data)) == (0x12345678, True, b"")
-            assert a.recv(0.2) is None and b.recv(0.2) is None  # nothing of its own comes back
+            forger.send(can.Message(arbitration_id=0x12345678, data=b"\x01\x02", is_extended_id=True))
+            m = loop.recv(5.0)
+            assert m is not None and m.is_extended_id and (m.arbitration_id, bytes(m.data)) == (0x12345678, b"\x01\x02")
+            loop.send(can.Message(arbitration_id=0x321, data=b"", is_extended_id=False))
+            forger.send(can.Message(arbitration_id=0x322, data=b"\x07", is_extended_id=False))  # after 0x321
+            m = loop.recv(5.0)
+            assert m is not None and (m.arbitration_id, bytes(m.data)) == (0x322, b"\x07")  # not its own 0x321
+            assert forger.recv(0.3) is None and loop.recv(0.2) is None
         finally:
-            a.shutdown()
-            b.shutdown()
+            loop.shutdown()
+            forger.shutdown()
 
 
 def test_a_faulted_split_run_with_a_restart_is_handled_safely(guest: BusGuest) -> None:

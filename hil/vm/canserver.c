@@ -1,7 +1,7 @@
 /* canserver: one SocketCAN interface served over TCP in socketcand's raw mode, for python-can's
  * `socketcand` interface (can.interfaces.socketcand) on another machine.
  *
- *   canserver [--bind ADDR] [--port PORT] [--once] [--serial NAME]...
+ *   canserver [--bind ADDR] [--port PORT] [--once] [--serial NAME]... [--serial-tx NAME]...
  *
  * Why it exists: the vcan bus lives in a guest kernel (this machine's kernel has no CAN), and Python
  * runs 8-10x slower there under TCG; with this server the HIL loop runs on the host and only the bus
@@ -22,7 +22,9 @@
  * is a TCP socket QEMU listens on): the guest's TCP/IP stack and QEMU's user-mode network are then off the
  * path, a third of the guest's time per HIL step under TCG (perf, December 2026). A port is one client slot
  * for good: the host connects (greeted with `< hi >`), leaves (its CAN socket closed), connects again. With
- * --serial and no --port there is no TCP listener.
+ * --serial and no --port there is no TCP listener. --serial-tx NAME: the same, for a client that only sends
+ * (a fault injector's forging node): it is given no bus frames, which would cost the guest a write to a port
+ * nobody reads for every frame on the bus.
  */
 #define _GNU_SOURCE
 #include <arpa/inet.h>
@@ -178,6 +180,7 @@ enum port_state {
 struct client {
     int tcp; /* the connection or the port's device; -1: a free TCP slot */
     int is_port;
+    int tx_only; /* --serial-tx: its CAN socket receives nothing */
     enum port_state port;
     int can;
     int raw;
@@ -283,6 +286,8 @@ static int commands(struct client *c)
         int rc = 0;
         if (strncmp(cmd, "open ", 5) == 0 && c->can < 0) {
             c->can = open_can(cmd + 5);
+            if (c->can >= 0 && c->tx_only)
+                setsockopt(c->can, SOL_CAN_RAW, CAN_RAW_FILTER, NULL, 0); /* no filter: no frame */
             rc = reply(c, c->can >= 0 ? "< ok >" : "< error could not open bus >");
         } else if (strcmp(cmd, "rawmode") == 0 && c->can >= 0) {
             c->raw = 1;
@@ -358,7 +363,7 @@ static int serve(int listener, int once)
             live += !c->is_port;
             fds[n] = (struct pollfd){c->tcp, (short)(POLLIN | (c->pending > 0 ? POLLOUT : 0)), 0};
             owner[n++] = c;
-            if (c->can >= 0 && c->raw) {
+            if (c->can >= 0 && c->raw && !c->tx_only) {
                 fds[n] = (struct pollfd){c->can, POLLIN, 0};
                 owner[n++] = c;
             }
@@ -488,10 +493,11 @@ int main(int argc, char **argv)
             }
         } else if (strcmp(argv[i], "--once") == 0) {
             once = 1;
-        } else if (strcmp(argv[i], "--serial") == 0 && i + 1 < argc) {
+        } else if ((strcmp(argv[i], "--serial") == 0 || strcmp(argv[i], "--serial-tx") == 0) && i + 1 < argc) {
+            int tx_only = strcmp(argv[i], "--serial-tx") == 0;
             const char *name = argv[++i];
             if (nports == MAX_CLIENTS - 1) {
-                fprintf(stderr, "canserver: at most %d --serial ports\n", MAX_CLIENTS - 1);
+                fprintf(stderr, "canserver: at most %d serial ports\n", MAX_CLIENTS - 1);
                 return 2;
             }
             int fd = open_port(name);
@@ -502,10 +508,12 @@ int main(int argc, char **argv)
             struct client *c = &clients[nports++];
             c->tcp = fd;
             c->is_port = 1;
+            c->tx_only = tx_only;
             c->port = PORT_WAIT;
             reset(c);
         } else {
-            fprintf(stderr, "usage: canserver [--bind ADDR] [--port PORT] [--once] [--serial NAME]...\n");
+            fprintf(stderr, "usage: canserver [--bind ADDR] [--port PORT] [--once] [--serial NAME]... "
+                            "[--serial-tx NAME]...\n");
             return 2;
         }
     }

@@ -44,7 +44,8 @@ from twmr.hil.firmware import ExitSummary, FirmwareProcess, stderr_tail
 CANSERVER = REPO_ROOT / "build" / "canserver"
 #: The agent's port in the guest (forwarded from a free host port).
 AGENT_PORT = 29537
-#: The guest's bus connections (virtio-serial ports, one client each): the loop's, and its fault layer's forger.
+#: The guest's bus connections (virtio-serial ports, one client each): the loop's, and its fault layer's forger,
+#: which only sends (canserver --serial-tx: no bus frame is written to a port nobody reads).
 BUS_CONNECTIONS = 2
 #: How long the guest may take to boot and start both servers (TCG boot ~15-50 s, the agent's imports).
 BOOT_TIMEOUT_S = 240.0
@@ -176,8 +177,8 @@ class BusGuest:
 
     def bus_options(self, connection: int = 0) -> dict[str, Any]:
         """python-can's ``socketcand`` bus options of the guest's bus connection ``connection`` (0: the loop's,
-        1: its fault layer's forger; each takes one client at a time): ``can.Bus(interface="socketcand",
-        **bus_options(i))``."""
+        1: its fault layer's forger, which is given no bus frames; each takes one client at a time):
+        ``can.Bus(interface="socketcand", **bus_options(i))``."""
         if not 0 <= connection < len(self.bus):
             raise ValueError(f"the vcan guest serves {len(self.bus)} bus connections (0-{len(self.bus) - 1}), "
                              f"not {connection}")  # fmt: skip
@@ -202,8 +203,7 @@ class BusGuest:
         agent = vm.PortForward(agent.host_addr, agent.host_port, AGENT_PORT)
         tmp = tempfile.TemporaryDirectory(prefix="twmr-busguest-")
         argv = [sys.executable, "-m", "twmr.hil.remote", "--canserver", str(exe), "--agent-port", str(AGENT_PORT)]
-        for p in bus:
-            argv += ["--serial", p.name]
+        argv += ["--serial", bus[0].name, *(x for p in bus[1:] for x in ("--serial-tx", p.name))]
         if progress:
             print(f"twmr: booting the vcan guest for the bus and the firmware ({_boot_estimate()}); "
                   "the loop runs here", file=sys.stderr)  # fmt: skip
@@ -327,9 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m twmr.hil.remote", description=main.__doc__)
     ap.add_argument("--canserver", type=Path, required=True)
     ap.add_argument("--serial", action="append", required=True, help="a virtio-serial port canserver serves")
+    ap.add_argument("--serial-tx", action="append", default=[], help="one whose client only sends")
     ap.add_argument("--agent-port", type=int, default=AGENT_PORT)
     a = ap.parse_args(argv)
-    ports = [x for name in a.serial for x in ("--serial", name)]
+    ports = [*(x for n in a.serial for x in ("--serial", n)), *(x for n in a.serial_tx for x in ("--serial-tx", n))]
     server = subprocess.Popen([str(a.canserver), *ports], stdout=subprocess.PIPE, text=True)
     assert server.stdout is not None
     if server.stdout.readline().strip() != "ready":

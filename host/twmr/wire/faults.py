@@ -822,15 +822,20 @@ def _data_ids() -> dict[int, int]:
 class _TransportBus(can.BusABC):
     """A ``twmr.wire.transport.Transport`` seen as a python-can bus (what a ``FaultBus`` wraps)."""
 
-    def __init__(self, transport: Transport, stamp: Callable[[float], None]) -> None:
+    def __init__(self, transport: Transport, stamp: Callable[[float], None], *, after: Transport | None = None) -> None:
         self.transport = transport
         self._stamp = stamp
+        self._after = after  # a rogue's frame goes on the wire after what this transport holds, and at once
         self.channel_info = type(transport).__name__
         super().__init__(channel="")
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._stamp(msg.timestamp)
+        if self._after is not None:
+            self._after.flush()
         self.transport.send(msg.arbitration_id, bytes(msg.data))
+        if self._after is not None:
+            self.transport.flush()
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         f = self.transport.recv(0.0 if timeout is None else timeout)
@@ -898,8 +903,8 @@ class FaultLayer(Transport):
         if rogue is not None:
             rogue.clock = self._stamp_now
         self._events_file: IO[str] | None = events_path.open("w") if events_path is not None else None
-        self.bus = FaultBus(_TransportBus(inner, self._set_stamp), self.spec, seed=seed, clock=clock,
-                            rogue=_TransportBus(rogue, self._set_stamp) if rogue is not None else None)  # fmt: skip
+        forger = _TransportBus(rogue, self._set_stamp, after=inner) if rogue is not None else None
+        self.bus = FaultBus(_TransportBus(inner, self._set_stamp), self.spec, seed=seed, clock=clock, rogue=forger)
         tid = proto_mod.TORQUE_COMMAND_ID
         inbound_ids = self.spec.inbound_ids
         items = tuple(i for i in self.spec.items if i.kind in INBOUND_KINDS and inbound_ids & set(i.targets))
@@ -963,6 +968,7 @@ class FaultLayer(Transport):
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
 
     def drain_wire(self) -> list[Frame]:
+        self.inner.flush()
         self.inner.wire.clear()
         if self.rogue is not None:
             self.rogue.wire.clear()
@@ -973,6 +979,10 @@ class FaultLayer(Transport):
     def advance(self, t_s: float) -> None:
         self.bus.advance(t_s)
         self._collect()
+        self.inner.flush()
+
+    def flush(self) -> None:
+        self.inner.flush()
 
     def inbound(self, frame: Frame) -> list[Frame]:
         ib = self.inbound_bus

@@ -107,6 +107,9 @@ class Transport:
     def advance(self, t_s: float) -> None:
         """Simulated time moves on to ``t_s`` (a plain bus has nothing queued; the fault layer releases)."""
 
+    def flush(self) -> None:
+        """Put on the wire now what ``send`` held back (a batching transport; the others send at once)."""
+
     def inbound(self, frame: Frame) -> list[Frame]:
         """What the host receives of a frame the firmware put on the wire (a plain bus: the frame itself)."""
         return [frame]
@@ -128,34 +131,67 @@ class Transport:
 
 
 class PythonCanTransport(Transport):
-    """Any python-can bus (socketcan, slcan, pcan, virtual, a fault-injecting wrapper ...)."""
+    """Any python-can bus (socketcan, slcan, pcan, virtual, a fault-injecting wrapper ...).
 
-    def __init__(self, bus: can.BusABC, log: FrameLog) -> None:
+    Over socketcand the frames sent in one period leave in one write (``batch``): held by ``send`` until the
+    loop moves time on (``advance``), receives, or drains the wire. Across QEMU's virtio-serial port to the
+    vcan guest each write is an interrupt and a wake-up of canserver under TCG; one write a period made the
+    split run 1.15-1.4x faster (docs/benchmarks.md). The frames keep their order and their log times.
+    """
+
+    def __init__(self, bus: can.BusABC, log: FrameLog, *, batch: bool = False) -> None:
         super().__init__(log)
         self.bus = bus
+        self._held: list[can.Message] | None = [] if batch else None
 
     @classmethod
     def open(cls, interface: str, channel: str, log: FrameLog,
              options: Mapping[str, Any] | None = None) -> PythonCanTransport:  # fmt: skip
         """``can.Bus(interface, channel, **options)`` (the interface's own options: socketcand's host, port)."""
         try:
-            t = cls(can.Bus(interface=interface, channel=channel, **(options or {})), log)
-            t.late_filters = interface == "socketcand"
+            socketcand = interface == "socketcand"
+            t = cls(can.Bus(interface=interface, channel=channel, **(options or {})), log, batch=socketcand)
+            t.late_filters = socketcand
             return t
         except (OSError, can.CanError, ValueError, ImportError) as exc:
             raise HilError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
 
     def send(self, arbitration_id: int, data: bytes) -> None:
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-        try:
-            self.bus.send(msg)
-        except (can.CanError, OSError) as exc:  # OSError: a socketcand connection that went away
-            raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
+        if self._held is not None:
+            self._held.append(msg)
+        else:
+            try:
+                self.bus.send(msg)
+            except (can.CanError, OSError) as exc:  # OSError: a socketcand connection that went away
+                raise HilError(f"CAN send of 0x{arbitration_id:03X} failed: {exc}") from exc
         now = self.clock()
         self.log.add(now, arbitration_id, data, False)
         self.wire.append(Frame(arbitration_id, data, now))
 
+    def flush(self) -> None:
+        held = self._held
+        if not held:
+            return
+        # python-can's socketcand client writes each message with its own sendall (_tcp_send); the same text,
+        # joined, in one (tests/test_transport_batch.py pins both to the installed python-can).
+        text = "".join(socketcand_text(m) for m in held)
+        ids = ", ".join(f"0x{m.arbitration_id:03X}" for m in held)
+        held.clear()
+        try:
+            self.bus._tcp_send(text)  # type: ignore[attr-defined]
+        except (can.CanError, OSError) as exc:
+            raise HilError(f"CAN send of {ids} failed: {exc}") from exc
+
+    def drain_wire(self) -> list[Frame]:
+        self.flush()
+        return super().drain_wire()
+
+    def advance(self, t_s: float) -> None:
+        self.flush()
+
     def recv(self, timeout_s: float) -> Frame | None:
+        self.flush()
         try:
             msg = self.bus.recv(timeout=timeout_s)
         except can.CanError as exc:  # e.g. a bus across a network that went away (socketcand)
@@ -170,10 +206,21 @@ class PythonCanTransport(Transport):
         return Frame(msg.arbitration_id, data, now)
 
     def receive_only(self, ids: Iterable[int]) -> None:
+        self.flush()
         self.bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
 
     def close(self) -> None:
-        self.bus.shutdown()
+        try:
+            self.flush()
+        finally:
+            self.bus.shutdown()
+
+
+def socketcand_text(msg: can.Message) -> str:
+    """``msg`` as python-can's socketcand client sends it (``< send ID LEN B0 ... >``)."""
+    from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
+
+    return str(convert_can_message_to_ascii_message(msg))
 
 
 _CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: can_id, len, pad, res0, res1, data[8]
