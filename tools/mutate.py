@@ -591,7 +591,8 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
         return run_c(mod, only=[int(mutant_id.rsplit("#", 1)[1])])["mutants"].get(mutant_id, "stale")
     stage = cache.get(mod.name)
     if stage is None:
-        stage = BUILD / "check" / mod.name
+        # MUTATE_CHECK_TAG: a stage of one's own (two engineers checking mutants of one module at once)
+        stage = BUILD / "check" / (os.environ.get("MUTATE_CHECK_TAG", "") + mod.name)
         _stage(stage)
         with open(stage / "pyproject.toml", "a") as f:
             f.write(_mutmut_section(mod))
