@@ -825,7 +825,7 @@ class _TransportBus(can.BusABC):
     def __init__(self, transport: Transport, stamp: Callable[[float], None], *, after: Transport | None = None) -> None:
         self.transport = transport
         self._stamp = stamp
-        self._after = after  # a rogue's frame goes on the wire after what this transport holds, and at once
+        self._after = after  # a forger: its frame goes on the wire after what ``after`` (the loop's) holds, and at once
         self.channel_info = type(transport).__name__
         super().__init__(channel="")
 
