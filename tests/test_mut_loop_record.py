@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -111,18 +112,33 @@ def untouched() -> HilResult:
 
 
 # ------------------------------------------------------------------------------ loose matching ----
-def test_loose_a_torque_that_differs_is_one_mismatch_at_its_step_with_both_frames() -> None:
-    sent: dict[str, bytes] = {}
+def _with_torque(outs: Frames, d: bytes) -> Frames:
+    """``outs`` with its TorqueCommand's bytes replaced by ``d``."""
+    return [(f, d if f == TQ else x) for f, x in outs]
+
+
+def _at_set_k(sent: dict[str, bytes], rewrite: Callable[[bytes, Frames], Frames]) -> Tamper:
+    """A board tamper: the frames answering set K (its torque kept in ``sent["want"]``) become ``rewrite(torque,
+    frames)``; every other set goes out as the firmware made it."""
 
     def tamper(step: int, outs: Frames) -> Frames:
         d = _torque_of(outs)
         if step != K or d is None:
             return outs
         sent["want"] = d
-        sent["got"] = _reencode(d, left=CODEC.decode_torque(d).torque_left_raw + 1)
-        return [(f, sent["got"] if f == TQ else x) for f, x in outs]
+        return rewrite(d, outs)
 
-    res = _loose(tamper)
+    return tamper
+
+
+def test_loose_a_torque_that_differs_is_one_mismatch_at_its_step_with_both_frames() -> None:
+    sent: dict[str, bytes] = {}
+
+    def differ(d: bytes, outs: Frames) -> Frames:
+        sent["got"] = _reencode(d, left=CODEC.decode_torque(d).torque_left_raw + 1)
+        return _with_torque(outs, sent["got"])
+
+    res = _loose(_at_set_k(sent, differ))
     assert res.mismatches == 1
     assert res.mismatch_examples == [Mismatch(K, sent["want"].hex(), sent["got"].hex())]
 
@@ -130,15 +146,11 @@ def test_loose_a_torque_that_differs_is_one_mismatch_at_its_step_with_both_frame
 def test_loose_invalid_torque_frames_are_mismatches_and_the_wait_for_the_answer_goes_on(untouched: HilResult) -> None:
     sent: dict[str, bytes] = {}
 
-    def tamper(step: int, outs: Frames) -> Frames:
-        d = _torque_of(outs)
-        if step != K or d is None:
-            return outs
-        sent["want"] = d
+    def invalid_first(d: bytes, outs: Frames) -> Frames:
         sent["bad"] = d[:7] + bytes([d[7] ^ 0x5A])  # a CRC error
         return [(TQ, b""), (TQ, sent["bad"]), *outs]
 
-    res = _loose(tamper)
+    res = _loose(_at_set_k(sent, invalid_first))
     assert res.mismatch_examples == [Mismatch(K, sent["want"].hex(), "invalid frame"),
                                      Mismatch(K, sent["want"].hex(), sent["bad"].hex())]  # fmt: skip
     np.testing.assert_array_equal(res.u, untouched.u)  # the real answer came after them and was applied
@@ -315,7 +327,7 @@ def test_mismatches_and_deadline_misses_are_recorded_as_events_at_their_step(tmp
             return outs
         if step == k1:
             sent["got"], sent["want"] = _reencode(d, left=CODEC.decode_torque(d).torque_left_raw + 3), d
-            return [(f, sent["got"] if f == TQ else x) for f, x in outs]
+            return _with_torque(outs, sent["got"])
         if step == k2:
             return [(f, x) for f, x in outs if f != TQ]
         return outs

@@ -357,7 +357,7 @@ def _called_at_import(path: Path) -> set[str]:
 
 def _function_of(mutant_id: str) -> str:
     """The mutated function's own name: twmr.m.x_f__mutmut_3 -> f, twmr.m.xǁClsǁmeth__mutmut_1 -> meth."""
-    mangled = mutant_id.rpartition(".")[2].partition("__mutmut_")[0]
+    mangled = _mangled(mutant_id)
     return mangled.rpartition("ǁ")[2] if "ǁ" in mangled else mangled.removeprefix("x_")
 
 

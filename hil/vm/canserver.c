@@ -178,7 +178,7 @@ enum port_state {
 
 /* One client: its TCP connection or virtio port, its own raw CAN socket once opened, its unparsed input. */
 struct client {
-    int tcp; /* the connection or the port's device; -1: a free TCP slot */
+    int fd; /* the TCP connection or the port's device; -1: a free TCP slot */
     int is_port;
     int tx_only; /* --serial-tx: its CAN socket receives nothing */
     enum port_state port;
@@ -210,19 +210,19 @@ static void drop(struct client *c)
         c->port = c->port == PORT_LIVE ? PORT_FAILED : c->port;
         return;
     }
-    close(c->tcp);
-    c->tcp = -1;
+    close(c->fd);
+    c->fd = -1;
 }
 
 /* Write or read a client's connection (a socket: send/recv, so a peer gone is EPIPE, never SIGPIPE). */
 static ssize_t put(struct client *c, const char *s, size_t n)
 {
-    return c->is_port ? write(c->tcp, s, n) : send(c->tcp, s, n, MSG_NOSIGNAL | MSG_DONTWAIT);
+    return c->is_port ? write(c->fd, s, n) : send(c->fd, s, n, MSG_NOSIGNAL | MSG_DONTWAIT);
 }
 
 static ssize_t get(struct client *c, char *s, size_t n)
 {
-    return c->is_port ? read(c->tcp, s, n) : recv(c->tcp, s, n, 0);
+    return c->is_port ? read(c->fd, s, n) : recv(c->fd, s, n, 0);
 }
 
 /* Send what the socket takes now of c's queued frames (non-blocking); -1 when the connection is gone. */
@@ -323,14 +323,14 @@ static void port_hangup(struct client *c)
  * unread is dropped first); a failed one is drained until it leaves. 1 when it is live now. */
 static int port_look(struct client *c)
 {
-    struct pollfd p = {c->tcp, POLLOUT, 0};
+    struct pollfd p = {c->fd, POLLOUT, 0};
     if (poll(&p, 1, 0) < 0 || (p.revents & POLLHUP)) {
         if (c->port != PORT_WAIT)
             port_hangup(c);
         return 0;
     }
     char sink[512];
-    while (read(c->tcp, sink, sizeof sink) > 0)
+    while (read(c->fd, sink, sizeof sink) > 0)
         ;
     if (c->port == PORT_FAILED)
         return 0;
@@ -354,14 +354,14 @@ static int serve(int listener, int once)
         int live = 0, looking = 0;
         for (size_t i = 0; i < MAX_CLIENTS; i++) {
             struct client *c = &clients[i];
-            if (c->tcp < 0)
+            if (c->fd < 0)
                 continue;
             if (c->is_port && c->port != PORT_LIVE && !port_look(c)) {
                 looking = 1;
                 continue;
             }
             live += !c->is_port;
-            fds[n] = (struct pollfd){c->tcp, (short)(POLLIN | (c->pending > 0 ? POLLOUT : 0)), 0};
+            fds[n] = (struct pollfd){c->fd, (short)(POLLIN | (c->pending > 0 ? POLLOUT : 0)), 0};
             owner[n++] = c;
             if (c->can >= 0 && c->raw && !c->tx_only) {
                 fds[n] = (struct pollfd){c->can, POLLIN, 0};
@@ -377,7 +377,7 @@ static int serve(int listener, int once)
         }
         for (nfds_t k = 1; k < n; k++) {
             struct client *c = owner[k];
-            if (c->tcp < 0 || (c->is_port && c->port != PORT_LIVE))
+            if (c->fd < 0 || (c->is_port && c->port != PORT_LIVE))
                 continue;
             if (fds[k].fd == c->can) {
                 struct can_frame f;
@@ -426,7 +426,7 @@ static int serve(int listener, int once)
                 continue;
             struct client *slot = NULL;
             for (size_t i = 0; i < MAX_CLIENTS && slot == NULL; i++)
-                if (clients[i].tcp < 0)
+                if (clients[i].fd < 0)
                     slot = &clients[i];
             if (slot == NULL) {
                 (void)say(t, "< error too many clients >");
@@ -435,7 +435,7 @@ static int serve(int listener, int once)
             }
             int one = 1;
             setsockopt(t, IPPROTO_TCP, TCP_NODELAY, &one, sizeof one);
-            slot->tcp = t;
+            slot->fd = t;
             reset(slot);
             served = 1;
             if (reply(slot, "< hi >") < 0)
@@ -479,7 +479,7 @@ int main(int argc, char **argv)
     int once = 0, port_given = 0;
     size_t nports = 0;
     for (size_t i = 0; i < MAX_CLIENTS; i++)
-        clients[i].tcp = clients[i].can = -1;
+        clients[i].fd = clients[i].can = -1;
     for (int i = 1; i < argc; i++) {
         if (strcmp(argv[i], "--bind") == 0 && i + 1 < argc) {
             bind_addr = argv[++i];
@@ -506,7 +506,7 @@ int main(int argc, char **argv)
                 return 1;
             }
             struct client *c = &clients[nports++];
-            c->tcp = fd;
+            c->fd = fd;
             c->is_port = 1;
             c->tx_only = tx_only;
             c->port = PORT_WAIT;

@@ -176,11 +176,11 @@ class PythonCanTransport(Transport):
         # python-can's socketcand client writes each message with its own sendall (_tcp_send); the same text,
         # joined, in one (tests/test_transport_batch.py pins both to the installed python-can).
         text = "".join(socketcand_text(m) for m in held)
-        ids = ", ".join(f"0x{m.arbitration_id:03X}" for m in held)
-        held.clear()
+        sent, self._held = held, []
         try:
             self.bus._tcp_send(text)  # type: ignore[attr-defined]
         except (can.CanError, OSError) as exc:
+            ids = ", ".join(f"0x{m.arbitration_id:03X}" for m in sent)
             raise HilError(f"CAN send of {ids} failed: {exc}") from exc
 
     def drain_wire(self) -> list[Frame]:
