@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -66,7 +67,11 @@ def test_the_bus_connections_greet_every_client_and_the_forgers_frames_reach_the
     def bus(i: int) -> can.BusABC:
         return can.Bus(interface="socketcand", channel="vcan0", **guest.bus_options(i))
 
-    for _ in range(2):  # the second time round: both ports after their first client left
+    for round_ in range(2):  # the second time round: both ports after their first client left
+        if round_:
+            # Known limit (issue 10's note): a reconnect so quick that the guest never sees the port without a host
+            # (virtio-serial's close and open in one batch) is taken for the old client, not greeted, and hangs.
+            time.sleep(0.2)
         loop, forger = bus(0), bus(1)
         try:
             forger.send(can.Message(arbitration_id=0x12345678, data=b"\x01\x02", is_extended_id=True))
