@@ -227,9 +227,12 @@ def test_a_full_live_queue_drops_records_instead_of_blocking() -> None:
         lv.close()
 
 
-async def _watch(port: int, topics: set[str], want: int) -> tuple[dict[str, dict], dict[str, list[dict]]]:
+async def _watch(
+    port: int, topics: set[str], want: int, done_at: list[float] | None = None
+) -> tuple[dict[str, dict], dict[str, list[dict]]]:
     """A Foxglove WebSocket client offering only ``foxglove.sdk.v1`` (as PlotJuggler's Foxglove Bridge client
-    does): read the advertisement, subscribe to ``topics``, collect ``want`` messages."""
+    does): read the advertisement, subscribe to ``topics``, collect ``want`` messages. ``done_at`` gets the
+    monotonic time the last of them arrived (the close handshake after it may take seconds)."""
     import websockets
 
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL]) as ws:  # type: ignore[list-item]
@@ -250,21 +253,25 @@ async def _watch(port: int, topics: set[str], want: int) -> tuple[dict[str, dict
                 if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData: op, subscription id, log time, payload
                     sub_id, _log_ns = struct.unpack_from("<IQ", msg, 1)
                     got[by_sub[sub_id]].append(json.loads(msg[13:]))
+            if done_at is not None:
+                done_at.append(time.monotonic())
         return channels, got
 
 
-
-async def _watch_when_up(port: int, topics: set[str], want: int, tries: int = 300) -> tuple[dict, dict]:
+async def _watch_when_up(
+    port: int, topics: set[str], want: int, tries: int = 300, done_at: list[float] | None = None
+) -> tuple[dict, dict]:
     """``_watch``, retried until the server answers: it starts with the run (and through a port forwarded into
     the guest, QEMU accepts the connection here and closes it while nothing listens there yet)."""
     import websockets
 
     for _ in range(tries):
         try:
-            return await _watch(port, topics, want)
+            return await _watch(port, topics, want, done_at)
         except (OSError, EOFError, websockets.exceptions.InvalidHandshake, websockets.exceptions.ConnectionClosed):
             await asyncio.sleep(0.1)
     raise AssertionError(f"no live view on port {port}")
+
 
 def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> None:
     lv = LiveView(0, announce=False)
@@ -288,7 +295,6 @@ def test_live_view_advertises_the_channels_and_streams_a_running_recorder() -> N
     assert channels[TOPIC_EVENTS]["schemaName"] == "foxglove.Log" and channels[TOPIC_STATE]["encoding"] == "json"
     assert {"t_s", "tilt_rad"} <= set(got[TOPIC_STATE][0]) and got[TOPIC_FRAMES][0]["direction"] in ("tx", "rx")
     assert lv.published >= 50
-
 
 
 def test_the_live_view_decodes_only_what_a_client_subscribes_to() -> None:
@@ -326,6 +332,7 @@ def test_the_live_view_decodes_only_what_a_client_subscribes_to() -> None:
         feeder.join(10)
         rec.close()
     assert proto.SENSOR_IDS[0] in decoded
+
 
 def test_the_live_view_refuses_the_old_subprotocol_name_alone() -> None:
     """The fact README "Which subprotocol" documents: foxglove-sdk's handshake answers a client that offers
