@@ -81,3 +81,27 @@ def test_the_sample_of_an_interrupted_run_draws_only_its_settled_verdicts(mutate
     assert mutate.sample(1, 5, 1) == 0
     assert sorted(tested) == ["twmr.wire.e2e.x_f__mutmut_1", "twmr.wire.e2e.x_f__mutmut_3"]  # not the survivor
     assert "run interrupted (5 mutants unchecked)" in capsys.readouterr().out
+
+
+def test_verdicts_recorded_meanwhile_survive_a_check_and_a_resumed_run(mutate, monkeypatch, tmp_path: Path) -> None:
+    """Two checks and a resumed run of one module, each started from the file as it was: none undoes another's
+    verdicts (each re-reads the record under a lock before it writes)."""
+    monkeypatch.setattr(mutate, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(mutate, "BUILD", tmp_path / "build")
+    mutate.RESULTS.mkdir()
+    prior = {"module": "m", "kind": "py", "wall_s": 1.0, "unchecked": 1,
+             "mutants": {"f__mutmut_1": "survived", "f__mutmut_2": "survived", "g__mutmut_1": "survived"}}  # fmt: skip
+    mutate.save_result(json.loads(json.dumps(prior)))
+    mutate.record_verdicts("m", {"f__mutmut_1": "killed"})  # one engineer's check
+    mutate.record_verdicts("m", {"f__mutmut_2": "killed", "unknown__mutmut_9": "killed"})  # another's
+    ran = json.loads(json.dumps(prior))  # the resumed run: kept f's verdicts as they were, re-ran g
+    ran["mutants"]["g__mutmut_1"] = "killed"
+    ran["mutants"]["h__mutmut_1"] = "survived"
+    ran["unchecked"] = 0
+    mutate.save_run(ran, prior)
+    got = mutate.load_results()["m"]
+    assert got["mutants"] == {"f__mutmut_1": "killed", "f__mutmut_2": "killed", "g__mutmut_1": "killed",
+                              "h__mutmut_1": "survived"}  # fmt: skip
+    assert got["unchecked"] == 0
+    mutate.save_run({**ran, "mutants": {"f__mutmut_1": "survived"}}, None)  # a full run is the whole truth
+    assert mutate.load_results()["m"]["mutants"] == {"f__mutmut_1": "survived"}

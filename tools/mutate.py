@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -33,6 +35,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -525,6 +528,41 @@ def load_results() -> dict[str, dict]:
     return {p.name.removesuffix(".json"): json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
 
 
+@contextlib.contextmanager
+def _results_locked() -> Iterator[None]:
+    """One writer of docs/mutation/ at a time: checks by several engineers and a run may end together."""
+    BUILD.mkdir(parents=True, exist_ok=True)
+    with open(BUILD / "results.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def record_verdicts(module: str, verdicts: dict[str, str], **fields: object) -> dict | None:
+    """Set these mutants' verdicts in the module's recorded run, read afresh (not a copy loaded earlier, which
+    would undo what another check recorded meanwhile); ids the run does not know are left out."""
+    with _results_locked():
+        res = load_results().get(module)
+        if res is None:
+            return None
+        res["mutants"].update({m: v for m, v in verdicts.items() if m in res["mutants"]})
+        res.update(fields)
+        save_result(res)
+        return res
+
+
+def save_run(res: dict, prior: dict | None) -> None:
+    """Record a run; a resumed run keeps the verdicts that checks recorded while it ran (those of mutants it
+    kept, not re-tested: on disk they differ from the prior record it started from)."""
+    with _results_locked():
+        if prior is not None:
+            now = load_results().get(res["module"], {}).get("mutants", {})
+            was = prior["mutants"]
+            for mid, status in now.items():
+                if mid in was and status != was[mid] and res["mutants"].get(mid) == was[mid]:
+                    res["mutants"][mid] = status
+        save_result(res)
+
+
 def save_result(res: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{res['module']}.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
@@ -695,7 +733,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.resume and (mod.kind != "py" or prior is None):
                 ap.error(f"--resume: no recorded Python module run {name!r} in docs/mutation/")
             res = run_python(mod, args.jobs, prior) if mod.kind == "py" else run_c(mod)
-            save_result(res)
+            save_run(res, prior)
             k, e, n, surv = score(res, equivalents())
             print(
                 f"mutate: {name}: {n} mutants, {k} killed, {e} equivalent, {len(surv)} survived, {res['wall_s']} s",
@@ -708,7 +746,8 @@ def main(argv: list[str] | None = None) -> int:
         mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
         if mod is None:
             ap.error(f"unknown Python module {args.module!r}")
-        save_result(collect_python(mod, load_results().get(args.module)))
+        prior = load_results().get(args.module)
+        save_run(collect_python(mod, prior), prior)
         return write_report()
     if args.cmd == "rerun":
         mod = {m.name: m for m in modules() if m.kind == "py"}.get(args.module)
@@ -719,9 +758,8 @@ def main(argv: list[str] | None = None) -> int:
         ids = sorted(m for m, st in res["mutants"].items() if st not in STATUS_KILLED | {"invalid"} and m not in equiv)
         t0 = time.monotonic()
         new = rerun_python(mod, ids, args.jobs) if ids else {}
-        res["mutants"].update(new)
-        res["rerun"] = {"mutants": len(ids), "wall_s": round(time.monotonic() - t0, 1), "load_avg": _load()}
-        save_result(res)
+        rerun = {"mutants": len(ids), "wall_s": round(time.monotonic() - t0, 1), "load_avg": _load()}
+        res = record_verdicts(mod.name, new, rerun=rerun) or res
         k, e, n, surv = score(res, equiv)
         print(
             f"mutate: {mod.name}: re-ran {len(ids)} survivors; now {n} mutants, {k} killed, {e} equivalent, "
@@ -735,15 +773,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     cache: dict[str, Path] = {}
     worst = 0
-    results = load_results()
     for mid in args.ids:
         status = _test_one(mid, cache)
-        print(f"{status:10s} {mid}")
+        print(f"{status:10s} {mid}", flush=True)
         worst |= status not in STATUS_KILLED
-        res = results.get(_module_of(mid).name)
-        if res is not None and mid in res["mutants"]:
-            res["mutants"][mid] = status
-            save_result(res)
+        record_verdicts(_module_of(mid).name, {mid: status})
     write_report()
     return worst
 
