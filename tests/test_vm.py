@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -184,6 +185,12 @@ def test_scripts_are_executable_and_parse(script: str) -> None:
     path = VM_DIR / script
     assert os.access(path, os.X_OK), f"{path} is not executable"
     subprocess.run(["bash", "-n", str(path)], check=True)
+
+
+def test_the_guests_can_interfaces_are_the_ones_the_script_brings_up() -> None:
+    """One list: the split run's check (twmr.hil.vm.GUEST_VCAN_CHANNELS) and the guest's setup loop agree."""
+    loops = re.findall(r"^\s*for ch in ([^;]+); do$", (VM_DIR / "run-in-guest.sh").read_text(), re.M)
+    assert [tuple(loop.split()) for loop in loops] == [vm.GUEST_VCAN_CHANNELS]
 
 
 @pytest.mark.parametrize("script", ["install.sh", "run-in-guest.sh"])

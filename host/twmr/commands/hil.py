@@ -26,7 +26,15 @@ from twmr.hil import guest as guest
 from twmr.hil.liveview import ADVERTISE_ENV
 from twmr.hil.loop import DEFAULT_FIRMWARE, HilResult, firmware_for, run_hil, scenario_design
 from twmr.hil.remote import BusGuest, split_refusal
-from twmr.hil.vm import GUEST_NET_ADDR, PortForward, _check_channel, check_listen, forward_port, in_guest
+from twmr.hil.vm import (
+    GUEST_NET_ADDR,
+    GUEST_VCAN_CHANNELS,
+    PortForward,
+    check_channel,
+    check_listen,
+    forward_port,
+    in_guest,
+)
 from twmr.report.tables import COLUMNS, THESIS_TABLES
 from twmr.sim.continuous import warn_design_eta
 from twmr.sim.mcsample import load_sample
@@ -282,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
         os.environ["CAN_BITRATE"] = str(args.bitrate)
     if args.interface == "socketcan":
         try:
-            _check_channel(args.channel)
+            check_channel(args.channel)
         except ValueError as exc:
             raise UsageError(f"--channel: {exc}") from None
     if not args.no_firmware and args.firmware != DEFAULT_FIRMWARE:
@@ -364,8 +372,9 @@ def _build_before_boot(args: argparse.Namespace, df: DesignFile) -> None:
 def _split_refusal(args: argparse.Namespace, profile: str) -> str | None:
     """Why this command's run cannot be split (None: it can): ``--vm bus`` refuses it, ``--vm auto`` then runs
     the whole command in the guest."""
-    if args.interface != "socketcan" or args.channel not in ("vcan0", "vcan1"):
-        return "the split run serves the guest's vcan0 or vcan1: use --interface socketcan --channel vcan0"
+    if args.interface != "socketcan" or args.channel not in GUEST_VCAN_CHANNELS:
+        names = " or ".join(GUEST_VCAN_CHANNELS)
+        return f"the split run serves the guest's {names}: use --interface socketcan --channel {GUEST_VCAN_CHANNELS[0]}"
     if args.no_firmware:
         return "the split run starts the firmware in the guest: a board on the bus (--no-firmware) is not there"
     return split_refusal(profile, args.mode)

@@ -22,9 +22,11 @@ from twmr.files import REPO_ROOT
 __all__ = [
     "GUEST_FAILED",
     "GUEST_NET_ADDR",
+    "GUEST_VCAN_CHANNELS",
     "IN_GUEST_ENV",
     "PortForward",
     "VmError",
+    "check_channel",
     "check_listen",
     "ensure_installed",
     "forward_port",
@@ -48,6 +50,8 @@ SYS_CLASS_NET = Path("/sys/class/net")
 #: The guest's address on QEMU's user-mode network (10.0.2.0/24, whose first DHCP lease is .15): where
 #: run-in-guest.sh's ``--hostfwd`` connections arrive, and so what a server in the guest binds to.
 GUEST_NET_ADDR = "10.0.2.15"
+#: The CAN interfaces run-in-guest.sh brings up in every guest (tests/test_vm.py reads them from the script).
+GUEST_VCAN_CHANNELS = ("vcan0", "vcan1")
 
 _IFF_UP = 0x1
 _CHANNEL_RE = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")  # Linux IFNAMSIZ - 1
@@ -58,7 +62,8 @@ class VmError(Exception):
     """The guest VM could not be installed or did not run the command."""
 
 
-def _check_channel(channel: str) -> str:
+def check_channel(channel: str) -> str:
+    """``channel``, refused (ValueError) unless it can be a Linux interface name: it goes into commands."""
     if not _CHANNEL_RE.match(channel) or channel in (".", ".."):
         raise ValueError(f"not a network interface name: {channel!r}")
     return channel
@@ -93,7 +98,7 @@ def host_has_can() -> bool:
 
 def vcan_up(channel: str = "vcan0") -> bool:
     """True if the network interface `channel` exists and is administratively up."""
-    _check_channel(channel)
+    check_channel(channel)
     if SYS_CLASS_NET.is_dir():
         try:
             flags = int((SYS_CLASS_NET / channel / "flags").read_text().strip(), 16)
@@ -117,7 +122,7 @@ def vcan_up(channel: str = "vcan0") -> bool:
 
 def vcan_setup_commands(channel: str = "vcan0", *, sudo: bool = True) -> list[str]:
     """Shell lines that create and raise a vcan interface on a kernel with CAN."""
-    _check_channel(channel)
+    check_channel(channel)
     pre = "sudo " if sudo else ""
     return [
         f"{pre}modprobe vcan",
