@@ -446,6 +446,8 @@ def _run_tests(stage: Path, tests: tuple[str, ...], timeout_s: float) -> str:
         r = subprocess.run(cmd, cwd=stage, env=_pytest_env(stage), capture_output=True, timeout=timeout_s, check=False)
     except subprocess.TimeoutExpired:
         return "timeout"
+    if r.returncode not in (0, 1):  # kept to be read: pytest's own error, not a test's verdict
+        (stage / "suspicious.txt").write_bytes(r.stdout[-4000:] + r.stderr[-4000:])
     return {0: "survived", 1: "killed"}.get(r.returncode, "suspicious")
 
 
@@ -620,10 +622,12 @@ def _module_of(mutant_id: str) -> Module:
     raise SystemExit(f"mutate: {mutant_id!r} names no mutant of a core module")
 
 
-def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
-    """Re-test one mutant against today's tests: apply it in a staged copy, run the module's mapped tests."""
+def _test_one(mutant_id: str, cache: dict[str, Path], tests: tuple[str, ...] = ()) -> str:
+    """Re-test one mutant against today's tests: apply it in a staged copy, run the module's mapped tests (or
+    ``tests``). A new stage is first tested unmutated: a test that fails there would 'kill' every mutant."""
     mod = _module_of(mutant_id)
     cfg = config()
+    tests = tests or mod.tests
     if mod.kind == "c":
         # Gone or no longer compiling: the source changed since the full run (its ids are per source text).
         return run_c(mod, only=[int(mutant_id.rsplit("#", 1)[1])])["mutants"].get(mutant_id, "stale")
@@ -635,13 +639,19 @@ def _test_one(mutant_id: str, cache: dict[str, Path]) -> str:
         with open(stage / "pyproject.toml", "a") as f:
             f.write(_mutmut_section(mod))
         _generate_mutants(stage)
+        clean = _run_tests(stage, tests, float(cfg["py_timeout_s"]))
+        if clean != "survived":
+            raise SystemExit(
+                f"mutate: the unmutated tree does not pass {' '.join(tests)} in {stage} ({clean}): "
+                f"mend the tests first (pytest's output: {stage}/suspicious.txt), or check with --tests FILE..."
+            )
         cache[mod.name] = stage
     src = stage / "src" / "twmr" / mod.path
     original = (ROOT / "host" / "twmr" / mod.path).read_bytes()
     try:
         if not _apply_python(stage, mutant_id):
             return "stale"  # the function changed since the full run: its mutant ids are not today's
-        return _run_tests(stage, mod.tests, float(cfg["py_timeout_s"]))
+        return _run_tests(stage, tests, float(cfg["py_timeout_s"]))
     finally:
         src.write_bytes(original)
 
@@ -718,6 +728,13 @@ def main(argv: list[str] | None = None) -> int:
     p_r.add_argument("--jobs", type=int, default=int(os.environ.get("MUTATE_JOBS", "1")))
     p_c = sub.add_parser("check", help="re-test mutants by id against today's tests")
     p_c.add_argument("ids", nargs="+")
+    p_c.add_argument(
+        "--tests",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="run only this test file (repeatable; a quick check of new tests): a kill is recorded, a survival is not",
+    )
     args = ap.parse_args(argv)
     cfg = config()
     if args.cmd == "run":
@@ -774,10 +791,11 @@ def main(argv: list[str] | None = None) -> int:
     cache: dict[str, Path] = {}
     worst = 0
     for mid in args.ids:
-        status = _test_one(mid, cache)
+        status = _test_one(mid, cache, tuple(args.tests))
         print(f"{status:10s} {mid}", flush=True)
         worst |= status not in STATUS_KILLED
-        record_verdicts(_module_of(mid).name, {mid: status})
+        if status in STATUS_KILLED or not args.tests:  # a subset of the tests cannot say a mutant survives
+            record_verdicts(_module_of(mid).name, {mid: status})
     write_report()
     return worst
 
