@@ -726,6 +726,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_r.add_argument("module")
     p_r.add_argument("--jobs", type=int, default=int(os.environ.get("MUTATE_JOBS", "1")))
+    p_r.add_argument(
+        "--ids",
+        type=Path,
+        metavar="FILE",
+        help="re-run the mutants named in FILE (whitespace-separated ids, any verdict: e.g. kills by quick checks)",
+    )
     p_c = sub.add_parser("check", help="re-test mutants by id against today's tests")
     p_c.add_argument("ids", nargs="+")
     p_c.add_argument(
@@ -772,7 +778,18 @@ def main(argv: list[str] | None = None) -> int:
         if mod is None or res is None:
             ap.error(f"no recorded Python module run {args.module!r} (docs/mutation/)")
         equiv = equivalents()
-        ids = sorted(m for m, st in res["mutants"].items() if st not in STATUS_KILLED | {"invalid"} and m not in equiv)
+        if args.ids is not None:
+            try:
+                ids = sorted(set(args.ids.read_text().split()))
+            except OSError as exc:
+                ap.error(f"--ids: {exc}")
+            unknown = [m for m in ids if m not in res["mutants"]]
+            if unknown:
+                ap.error(f"--ids: {len(unknown)} ids the recorded run of {mod.name} does not have, e.g. {unknown[0]}")
+        else:
+            ids = sorted(
+                m for m, st in res["mutants"].items() if st not in STATUS_KILLED | {"invalid"} and m not in equiv
+            )
         t0 = time.monotonic()
         new = rerun_python(mod, ids, args.jobs) if ids else {}
         rerun = {"mutants": len(ids), "wall_s": round(time.monotonic() - t0, 1), "load_avg": _load()}
