@@ -69,18 +69,38 @@ def test_a_resumed_run_keeps_only_the_verdicts_whose_function_and_module_are_unc
     assert mutate._kept({"mutants": res["mutants"]}, then) == {}  # a result without sources: nothing to trust
 
 
-def test_the_sample_of_an_interrupted_run_draws_only_its_settled_verdicts(mutate, monkeypatch, capsys) -> None:
-    res = {"module": "wire.e2e", "kind": "py", "unchecked": 5, "mutants": {
-        "twmr.wire.e2e.x_f__mutmut_1": "killed", "twmr.wire.e2e.x_f__mutmut_2": "survived",
-        "twmr.wire.e2e.x_f__mutmut_3": "survived"}}  # fmt: skip
+@pytest.mark.parametrize(
+    ("unchecked", "killed", "said"),
+    [(5, 1, "run interrupted (5 mutants unchecked)"), (0, 1, "below the floor")],
+)
+def test_an_unsettled_modules_sample_draws_only_its_settled_verdicts(
+    mutate, monkeypatch, capsys, unchecked: int, killed: int, said: str
+) -> None:
+    """An interrupted run, or one under the floor (its survivors are the work the table shows still to do):
+    the sample draws the verdicts it has settled, which must still hold."""
+    mutants = {f"twmr.wire.e2e.x_f__mutmut_{i}": "killed" for i in range(1, killed + 1)}
+    mutants |= {"twmr.wire.e2e.x_f__mutmut_90": "survived", "twmr.wire.e2e.x_f__mutmut_91": "survived"}
+    res = {"module": "wire.e2e", "kind": "py", "unchecked": unchecked, "mutants": mutants}
     monkeypatch.setattr(mutate, "load_results", lambda: {"wire.e2e": res})
     monkeypatch.setattr(mutate, "modules", lambda: [mutate.Module("py", "wire/e2e.py", ())])
-    monkeypatch.setattr(mutate, "equivalents", lambda: {"twmr.wire.e2e.x_f__mutmut_3": "same"})
+    monkeypatch.setattr(mutate, "equivalents", lambda: {"twmr.wire.e2e.x_f__mutmut_91": "same"})
     tested: list[str] = []
     monkeypatch.setattr(mutate, "_test_one", lambda mid, cache: tested.append(mid) or "killed")
     assert mutate.sample(1, 5, 1) == 0
-    assert sorted(tested) == ["twmr.wire.e2e.x_f__mutmut_1", "twmr.wire.e2e.x_f__mutmut_3"]  # not the survivor
-    assert "run interrupted (5 mutants unchecked)" in capsys.readouterr().out
+    assert sorted(tested) == ["twmr.wire.e2e.x_f__mutmut_1", "twmr.wire.e2e.x_f__mutmut_91"]  # not the survivor
+    assert said in capsys.readouterr().out
+
+
+def test_a_settled_modules_undocumented_survivor_fails_the_sample(mutate, monkeypatch) -> None:
+    """At or above the floor every recorded mutant may be drawn: one survivor nobody killed or argued fails it."""
+    mutants = {f"twmr.wire.e2e.x_f__mutmut_{i}": "killed" for i in range(1, 10)}
+    mutants["twmr.wire.e2e.x_f__mutmut_90"] = "survived"  # 9 of 10: 90 %, the floor
+    res = {"module": "wire.e2e", "kind": "py", "unchecked": 0, "mutants": mutants}
+    monkeypatch.setattr(mutate, "load_results", lambda: {"wire.e2e": res})
+    monkeypatch.setattr(mutate, "modules", lambda: [mutate.Module("py", "wire/e2e.py", ())])
+    monkeypatch.setattr(mutate, "equivalents", lambda: {})
+    monkeypatch.setattr(mutate, "_test_one", lambda mid, cache: mutants[mid])
+    assert mutate.sample(1, 10, 1) == 1
 
 
 def test_verdicts_recorded_meanwhile_survive_a_check_and_a_resumed_run(mutate, monkeypatch, tmp_path: Path) -> None:

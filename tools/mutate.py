@@ -622,9 +622,10 @@ def _module_of(mutant_id: str) -> Module:
     raise SystemExit(f"mutate: {mutant_id!r} names no mutant of a core module")
 
 
-def _test_one(mutant_id: str, cache: dict[str, Path], tests: tuple[str, ...] = ()) -> str:
+def _test_one(mutant_id: str, cache: dict[str, Path], tests: tuple[str, ...] = (), clean_first: bool = False) -> str:
     """Re-test one mutant against today's tests: apply it in a staged copy, run the module's mapped tests (or
-    ``tests``). A new stage is first tested unmutated: a test that fails there would 'kill' every mutant."""
+    ``tests``). ``clean_first``: a new stage is first tested unmutated (a test failing there would 'kill' every
+    mutant; the CI sample skips it: make test has run the whole suite on the same tree before it)."""
     mod = _module_of(mutant_id)
     cfg = config()
     tests = tests or mod.tests
@@ -639,7 +640,7 @@ def _test_one(mutant_id: str, cache: dict[str, Path], tests: tuple[str, ...] = (
         with open(stage / "pyproject.toml", "a") as f:
             f.write(_mutmut_section(mod))
         _generate_mutants(stage)
-        clean = _run_tests(stage, tests, float(cfg["py_timeout_s"]))
+        clean = _run_tests(stage, tests, float(cfg["py_timeout_s"])) if clean_first else "survived"
         if clean != "survived":
             raise SystemExit(
                 f"mutate: the unmutated tree does not pass {' '.join(tests)} in {stage} ({clean}): "
@@ -670,13 +671,16 @@ def sample(seed: int, per_module: int, per_c_module: int) -> int:
     recorded = load_results()
     for mod in modules():
         ids = sorted(results.get(mod.name, []))
-        if recorded.get(mod.name, {}).get("unchecked"):
-            # An interrupted run's survivors are its work still to do (the table says "run interrupted", make mutate
-            # fails on it): drawn from are the verdicts it has settled, which must still hold.
-            res = recorded[mod.name]
+        res = recorded.get(mod.name, {})
+        unsettled = (
+            f"run interrupted ({res['unchecked']} mutants unchecked)" if res.get("unchecked")
+            else "below the floor" if _below_floor(res, equiv) else ""
+        )  # fmt: skip
+        if unsettled:
+            # Its survivors are work still to do (the table says so, make mutate fails on it): drawn from are the
+            # verdicts it has settled, which must still hold.
             ids = [m for m in ids if res["mutants"][m] in STATUS_KILLED or m in equiv]
-            print(f"mutate: {mod.name}: run interrupted ({res['unchecked']} mutants unchecked); sampled from "
-                  "its killed and equivalent mutants")  # fmt: skip
+            print(f"mutate: {mod.name}: {unsettled}; sampled from its killed and equivalent mutants")
         want = per_c_module if mod.kind == "c" else per_module  # a C mutant costs a build of the core tests
         picked += rng.sample(ids, min(want, len(ids)))
     cache: dict[str, Path] = {}
@@ -697,6 +701,13 @@ def sample(seed: int, per_module: int, per_c_module: int) -> int:
         f"{time.monotonic() - t0:.0f} s"
     )
     return 1 if bad else 0
+
+
+def _below_floor(res: dict, equiv: dict[str, str]) -> bool:
+    if not res:
+        return False
+    k, e, n, _ = score(res, equiv)
+    return n > 0 and 100.0 * (k + e) / n < float(config()["floor_percent"])
 
 
 def load_committed_ids() -> dict[str, list[str]]:
@@ -808,7 +819,7 @@ def main(argv: list[str] | None = None) -> int:
     cache: dict[str, Path] = {}
     worst = 0
     for mid in args.ids:
-        status = _test_one(mid, cache, tuple(args.tests))
+        status = _test_one(mid, cache, tuple(args.tests), clean_first=True)
         print(f"{status:10s} {mid}", flush=True)
         worst |= status not in STATUS_KILLED
         if status in STATUS_KILLED or not args.tests:  # a subset of the tests cannot say a mutant survives
