@@ -446,8 +446,8 @@ def _run_tests(stage: Path, tests: tuple[str, ...], timeout_s: float) -> str:
         r = subprocess.run(cmd, cwd=stage, env=_pytest_env(stage), capture_output=True, timeout=timeout_s, check=False)
     except subprocess.TimeoutExpired:
         return "timeout"
-    if r.returncode not in (0, 1):  # kept to be read: pytest's own error, not a test's verdict
-        (stage / "suspicious.txt").write_bytes(r.stdout[-4000:] + r.stderr[-4000:])
+    # Kept to be read: why a clean run failed, or pytest's own error (a 'suspicious' verdict).
+    (stage / "last-run.txt").write_bytes(r.stdout[-4000:] + r.stderr[-4000:])
     return {0: "survived", 1: "killed"}.get(r.returncode, "suspicious")
 
 
@@ -644,7 +644,7 @@ def _test_one(mutant_id: str, cache: dict[str, Path], tests: tuple[str, ...] = (
         if clean != "survived":
             raise SystemExit(
                 f"mutate: the unmutated tree does not pass {' '.join(tests)} in {stage} ({clean}): "
-                f"mend the tests first (pytest's output: {stage}/suspicious.txt), or check with --tests FILE..."
+                f"mend the tests first (pytest's output: {stage}/last-run.txt), or check with --tests FILE..."
             )
         cache[mod.name] = stage
     src = stage / "src" / "twmr" / mod.path
