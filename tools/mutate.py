@@ -647,6 +647,8 @@ def _test_one(mutant_id: str, cache: dict[str, Path], tests: tuple[str, ...] = (
                 f"mend the tests first (pytest's output: {stage}/last-run.txt), or check with --tests FILE..."
             )
         cache[mod.name] = stage
+    # The map's globs see today's work tree; the stage is a copy of an earlier one (a file added since is not there).
+    tests = tuple(t for t in tests if (stage / t).exists())
     src = stage / "src" / "twmr" / mod.path
     original = (ROOT / "host" / "twmr" / mod.path).read_bytes()
     try:
