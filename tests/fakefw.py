@@ -5,6 +5,9 @@ feeds every frame it receives on a python-can bus (``virtual`` by default:
 no kernel CAN needed) to ``twmr.mirror.fwmodel.FirmwareModel`` and sends what the
 model sends. ``tamper(step, frames) -> frames`` lets a test make it
 misbehave (drop, alter, add, delay frames); ``die_at_step`` makes it exit.
+
+``ScriptedFirmware`` is an endpoint with no bus at all, for tests that script the frames themselves: it is up
+until the test kills or stops it, and counts its boots and ends.
 """
 
 from __future__ import annotations
@@ -21,6 +24,43 @@ from twmr.mirror.fwmodel import FirmwareModel
 from twmr.wire import protocol as proto_mod
 
 Tamper = Callable[[int, list[tuple[int, bytes]]], list[tuple[int, bytes]]]
+
+
+class ScriptedFirmware:
+    """A firmware endpoint whose life the test decides: up until killed or stopped (boots and ends counted, each
+    end returns ``stderr`` in its summary); ``exit_text`` is what it says of its exit."""
+
+    name = "scripted firmware"
+
+    def __init__(
+        self, up: bool = True, *, stderr: str = "", exit_text: str = "firmware exited with status 3: (scripted)"
+    ) -> None:
+        self.up = up
+        self.stderr = stderr
+        self.exit_text = exit_text
+        self.boots = 0
+        self.ends: list[str] = []
+
+    def start(self) -> None:
+        self.up = True
+        self.boots += 1
+
+    def alive(self) -> bool:
+        return self.up
+
+    def _end(self, how: str, status: int) -> ExitSummary:
+        self.up = False
+        self.ends.append(how)
+        return ExitSummary(status, {}, self.stderr)
+
+    def kill(self) -> ExitSummary:
+        return self._end("kill", -9)
+
+    def stop(self) -> ExitSummary:
+        return self._end("stop", 0)
+
+    def describe_exit(self) -> str:
+        return self.exit_text
 
 
 class ModelFirmware:

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 
-from fakefw import ModelFirmware, Tamper
+from fakefw import ModelFirmware, ScriptedFirmware, Tamper
 from twmr.control.designfile import load_design
 from twmr.errors import HilError, SimulationDiverged
 from twmr.fixedpoint.formats import fixed_point_design
@@ -106,32 +106,6 @@ class RecordingBus(Transport):
 
     def close(self) -> None:
         pass
-
-
-class ScriptedFirmware:
-    """A firmware endpoint whose life the test decides."""
-
-    name = "scripted firmware"
-
-    def __init__(self, up: bool = True) -> None:
-        self.up = up
-
-    def start(self) -> None:
-        self.up = True
-
-    def alive(self) -> bool:
-        return self.up
-
-    def kill(self) -> ExitSummary:
-        self.up = False
-        return ExitSummary(-9, {}, "")
-
-    def stop(self) -> ExitSummary:
-        self.up = False
-        return ExitSummary(0, {}, "")
-
-    def describe_exit(self) -> str:
-        return "firmware exited with status 3: (scripted)"
 
 
 def _bare(bus: Transport, fw: object = None, *, fx: Any = FX, scen: Scenario | None = None, record: bool = False,

@@ -16,10 +16,10 @@ import time
 
 import pytest
 
+from fakefw import ScriptedFirmware
 from twmr.control.designfile import load_design, scenario_design
 from twmr.errors import HilError
 from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
-from twmr.hil.firmware import ExitSummary
 from twmr.hil.host import FaultReport
 from twmr.hil.loop import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, HilLoop, Policy
 from twmr.sim.plant import plant
@@ -63,37 +63,6 @@ class SentBus(Transport):
     def requests(self) -> list[int]:
         """The mode requests of the HostCommands sent so far, in order."""
         return [CODEC.decode_command(d).mode_request for f, d in self.sent if f == proto.HOST_COMMAND_ID]
-
-
-class ScriptedFirmware:
-    """A firmware endpoint whose life the test decides (boots and ends counted)."""
-
-    name = "scripted firmware"
-
-    def __init__(self) -> None:
-        self.up = True
-        self.boots = 0
-        self.ends: list[str] = []
-
-    def start(self) -> None:
-        self.up = True
-        self.boots += 1
-
-    def alive(self) -> bool:
-        return self.up
-
-    def kill(self) -> ExitSummary:
-        self.up = False
-        self.ends.append("kill")
-        return ExitSummary(-9, {}, "")
-
-    def stop(self) -> ExitSummary:
-        self.up = False
-        self.ends.append("stop")
-        return ExitSummary(0, {}, "")
-
-    def describe_exit(self) -> str:
-        return "firmware exited with status 3: (scripted)"
 
 
 def _loop(*, fw: ScriptedFirmware | None = None, report: bool = True, policy: Policy | None = None,

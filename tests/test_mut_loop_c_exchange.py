@@ -23,11 +23,10 @@ from collections.abc import Callable, Iterable
 import pytest
 
 import twmr.hil.loop as loop_mod
-from fakefw import ModelFirmware
+from fakefw import ModelFirmware, ScriptedFirmware
 from twmr.control.designfile import load_design, scenario_design
 from twmr.errors import HilError
 from twmr.fixedpoint.formats import fixed_point_design
-from twmr.hil.firmware import ExitSummary
 from twmr.hil.host import FaultReport
 from twmr.hil.loop import HilLoop, Mismatch, Policy, run_hil
 from twmr.mirror.fwmodel import FirmwareModel
@@ -98,19 +97,16 @@ class EchoBus(Transport):
         pass
 
 
-class Endpoint:
+class Endpoint(ScriptedFirmware):
     """A firmware endpoint that is alive until the test (or ``dies_at``, a wall-clock instant) says otherwise."""
 
     name = "echo firmware"
 
     def __init__(self, dies_at: float | None = None, max_alive_calls: int = 10_000) -> None:
-        self.up = True
+        super().__init__(exit_text="firmware exited with status 3: (echo)")
         self.dies_at = dies_at
         self.calls = 0
         self.max_alive_calls = max_alive_calls
-
-    def start(self) -> None:
-        self.up = True
 
     def alive(self) -> bool:
         self.calls += 1
@@ -118,17 +114,6 @@ class Endpoint:
         if self.dies_at is not None and time.monotonic() >= self.dies_at:
             self.up = False
         return self.up
-
-    def kill(self) -> ExitSummary:
-        self.up = False
-        return ExitSummary(-9, {}, "")
-
-    def stop(self) -> ExitSummary:
-        self.up = False
-        return ExitSummary(0, {}, "")
-
-    def describe_exit(self) -> str:
-        return "firmware exited with status 3: (echo)"
 
 
 def _loop(bus: Transport, fw: object | None, *, record: bool = False, report: bool = True,

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fakefw import ModelFirmware
+from fakefw import ModelFirmware, ScriptedFirmware
 from twmr.control.designfile import load_design
 from twmr.errors import HilError
 from twmr.fixedpoint.formats import fixed_point_design
@@ -84,37 +84,6 @@ class ScriptedBus(Transport):
 
     def close(self) -> None:
         pass
-
-
-class ScriptedFirmware:
-    """A firmware endpoint whose life the test decides; each end returns the summary given."""
-
-    name = "scripted firmware"
-
-    def __init__(self, stderr: str = "") -> None:
-        self.up = True
-        self.stderr = stderr
-        self.ends: list[str] = []
-
-    def start(self) -> None:
-        self.up = True
-
-    def alive(self) -> bool:
-        return self.up
-
-    def _end(self, how: str, status: int) -> ExitSummary:
-        self.up = False
-        self.ends.append(how)
-        return ExitSummary(status, {}, self.stderr)
-
-    def kill(self) -> ExitSummary:
-        return self._end("kill", -9)
-
-    def stop(self) -> ExitSummary:
-        return self._end("stop", 0)
-
-    def describe_exit(self) -> str:
-        return "firmware exited with status 3: (scripted)"
 
 
 def _loop(bus: Transport | None = None, fw: object = None, *, record: bool = False, report: bool = True,
