@@ -275,6 +275,8 @@ def test_the_result_carries_the_trajectory_with_s_in_controller_units() -> None:
     np.testing.assert_array_equal(res.sim.x_ref, hl.refs[:10])
     np.testing.assert_allclose(res.sim.t, np.arange(10) * TS)
     assert res.final_status == {} and res.log_path is None and res.wall_s == 0.125 and res.faults is None
+    # The trajectory says which run it is, for the tables and plots that compare it with the simulations'.
+    assert (res.sim.scenario, res.sim.plant, res.sim.controller) == (hl.scen.name, "table-5.1", "oismc-firmware")
 
 
 def test_the_report_takes_the_runs_counts_and_instants() -> None:
