@@ -241,6 +241,28 @@ def test_a_firmware_dead_before_answering_identify_is_an_error_at_once_naming_th
         assert time.monotonic() - t0 < 0.5
 
 
+class _SilentFirmware(ScriptedFirmware):
+    """Alive and silent; the test fails (not hangs) if the loop keeps asking whether it lives."""
+
+    def alive(self) -> bool:
+        self.boots += 1  # here: the questions asked
+        assert self.boots <= 50, "the loop waits on past its limit"
+        return True
+
+
+def test_a_live_firmware_that_never_answers_identify_is_waited_for_up_to_the_limit_and_no_longer(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(identity, "IDENTIFY_TIMEOUT_S", 0.1)
+    bus = RecordingBus()
+    hl = _bare(bus, _SilentFirmware(), timeout_s=0.01)
+    t0 = time.monotonic()
+    with pytest.raises(HilError, match=r"^no FwIdentity from the firmware within 0.1 s of IDENTIFY"):
+        hl.identify()
+    assert 0.1 <= time.monotonic() - t0 < 1.0
+    assert sum(bus.timeouts) <= 0.1 + 1e-6  # the receives' waits add up to the limit at most
+
+
 # --------------------------------------------------------------------- the ODrive pre-roll ----
 
 

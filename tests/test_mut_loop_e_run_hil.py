@@ -360,3 +360,64 @@ def test_a_recorders_log_takes_the_frames_from_the_first_on_and_it_is_closed_wit
     assert kw["on_step"] is not None  # the recorder's hook
     [(exc, done)] = rec.closed
     assert isinstance(exc, _BuiltError) and done == {}
+
+
+# ------------------------------------------------------------------ what a finished run writes ----
+
+
+def test_a_finished_runs_sidecar_and_recording_say_what_ran_and_how_it_ended(tmp_path: Path) -> None:
+    """The sidecar (what `twmr replay` rebuilds the run from) names every input of a plain run, with no fault spec
+    or seed; the recording's result is the run's own counts. A short run on python-can's virtual bus with the
+    model firmware."""
+    from fakefw import ModelFirmware
+    from twmr import __version__
+    from twmr.control.designfile import scenario_design
+    from twmr.fixedpoint.formats import fixed_point_design
+    from twmr.hil.recording import METADATA_RESULT, info
+
+    df = load_design()
+    fx = fixed_point_design(scenario_design(df, scenario(SCEN)))
+    ch = "mut-loop-e-finished"
+    fw = ModelFirmware(fx, ch)
+    log, rec = tmp_path / "run.log", tmp_path / "run.mcap"
+    res = run_hil(SCEN, interface="virtual", channel=ch, firmware=fw, duration_s=0.05, log_path=log, record_path=rec)
+    assert res.mismatches == 0 and res.steps == 11
+    assert json.loads(sidecar_path(log).read_text()) == {
+        "twmr_version": __version__, "scenario": SCEN, "plant": res.sim.plant, "mode": "lockstep",
+        "design_sha256": df.sha256(), "design_source": df.source, "nominal": df.nominal, "ts_s": df.ts_s,
+        "faults": None, "seed": None, "firmware": fw.name, "clock": "can", "duration_s": 0.05,
+    }  # fmt: skip
+    done = {k: json.loads(v) for k, v in info(rec).metadata[METADATA_RESULT].items()}
+    assert done == {"steps": 11, "mismatches": 0, "deadline_misses": 0, "frames": done["frames"], "events": 0}
+    assert done["frames"] == res.frames_sent + res.frames_received
+
+
+def test_a_sampled_runs_imu_reads_the_samples_biases(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The firmware of a sampled run is fed IMU words that carry the sample's biases on the true state; the
+    wheel channels are the unbiased model's. A short run on python-can's virtual bus with the model firmware."""
+    from fakefw import ModelFirmware
+    from twmr.control.designfile import scenario_design
+    from twmr.fixedpoint.formats import fixed_point_design
+    from twmr.sim.sensors import SensorModel
+
+    bias = (0.01, -0.02, 0.03)
+    monkeypatch.setattr(mcsample, "load_sample", lambda path, pl, scen: (pl, scen, bias))
+    fx = fixed_point_design(scenario_design(load_design(), scenario(SCEN)))
+    ch = "mut-loop-e-sampled"
+    seen: list[tuple[Any, Any]] = []
+    x = [0.05, -0.1, 0.2, 0.3, 0.4, -0.5]
+
+    def on_step(hl: Any, k: int, t: float) -> None:
+        if k == 0:
+            s = hl.loop.sensors
+            seen.append((s.measure(x, 0.0, 0.0), SensorModel.measure(s.inner, x, 0.0, 0.0)))
+
+    run_hil(SCEN, interface="virtual", channel=ch, firmware=ModelFirmware(fx, ch), duration_s=0.02,
+            sample="s.toml", on_step=on_step)  # fmt: skip
+    [(biased, plain)] = seen
+    assert (biased.pitch_raw, biased.pitch_rate_raw, biased.yaw_rate_raw) == (
+        round((x[0] + bias[0]) * 8192), round((x[1] + bias[1]) * 1024), round((x[5] + bias[2]) * 1024)
+    )
+    assert biased._replace(pitch_raw=0, pitch_rate_raw=0, yaw_rate_raw=0) == plain._replace(
+        pitch_raw=0, pitch_rate_raw=0, yaw_rate_raw=0
+    )

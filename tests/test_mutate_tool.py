@@ -122,6 +122,6 @@ def test_verdicts_recorded_meanwhile_survive_a_check_and_a_resumed_run(mutate, m
     got = mutate.load_results()["m"]
     assert got["mutants"] == {"f__mutmut_1": "killed", "f__mutmut_2": "killed", "g__mutmut_1": "killed",
                               "h__mutmut_1": "survived"}  # fmt: skip
-    assert got["unchecked"] == 0
+    assert got["unchecked"] == 0 and got["wall_s"] == 2.0  # the parts' wall times summed
     mutate.save_run({**ran, "mutants": {"f__mutmut_1": "survived"}}, None)  # a full run is the whole truth
     assert mutate.load_results()["m"]["mutants"] == {"f__mutmut_1": "survived"}

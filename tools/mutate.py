@@ -557,6 +557,9 @@ def save_run(res: dict, prior: dict | None) -> None:
     kept, not re-tested: on disk they differ from the prior record it started from)."""
     with _results_locked():
         if prior is not None:
+            # The wall time of a run resumed across sessions is the sum of its parts, when each part was timed.
+            before, now_s = prior.get("wall_s"), res["wall_s"]
+            res["wall_s"] = round(before + now_s, 1) if before is not None and now_s is not None else None
             now = load_results().get(res["module"], {}).get("mutants", {})
             was = prior["mutants"]
             for mid, status in now.items():
