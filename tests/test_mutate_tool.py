@@ -125,3 +125,11 @@ def test_verdicts_recorded_meanwhile_survive_a_check_and_a_resumed_run(mutate, m
     assert got["unchecked"] == 0 and got["wall_s"] == 2.0  # the parts' wall times summed
     mutate.save_run({**ran, "mutants": {"f__mutmut_1": "survived"}}, None)  # a full run is the whole truth
     assert mutate.load_results()["m"]["mutants"] == {"f__mutmut_1": "survived"}
+
+
+def test_check_refuses_a_tests_file_that_is_not_there_before_staging_anything(mutate, capsys) -> None:
+    """A missing --tests file would leave pytest no file, and it would run the whole suite on every mutant."""
+    with pytest.raises(SystemExit) as exc:
+        mutate.main(["check", "twmr.wire.e2e.x_crc8__mutmut_1", "--tests", "tests/test_no_such_file.py"])
+    assert exc.value.code == 2
+    assert "--tests: no test file tests/test_no_such_file.py" in capsys.readouterr().err

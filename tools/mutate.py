@@ -812,7 +812,7 @@ def main(argv: list[str] | None = None) -> int:
         res = record_verdicts(mod.name, new, rerun=rerun) or res
         k, e, n, surv = score(res, equiv)
         print(
-            f"mutate: {mod.name}: re-ran {len(ids)} survivors; now {n} mutants, {k} killed, {e} equivalent, "
+            f"mutate: {mod.name}: re-ran {len(ids)} mutants; now {n} mutants, {k} killed, {e} equivalent, "
             f"{len(surv)} survived"
         )
         return write_report()
@@ -821,6 +821,11 @@ def main(argv: list[str] | None = None) -> int:
         return sample(
             seed, args.per_module or int(cfg["sample_per_module"]), args.per_module or int(cfg["c_sample_per_module"])
         )
+    missing = [t for t in args.tests if not (ROOT / t).is_file()]
+    if missing:  # before any staging: with no file left pytest would run the whole suite on each mutant
+        ap.error(f"--tests: no test file {missing[0]} (a path from the project root, e.g. tests/test_mut_x.py)")
+    if args.tests and any(_module_of(mid).kind == "c" for mid in args.ids):
+        ap.error("--tests: for Python mutants only (a C mutant runs its module's mapped tests)")
     cache: dict[str, Path] = {}
     worst = 0
     for mid in args.ids:
