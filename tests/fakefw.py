@@ -7,14 +7,15 @@ model sends. ``tamper(step, frames) -> frames`` lets a test make it
 misbehave (drop, alter, add, delay frames); ``die_at_step`` makes it exit.
 
 ``ScriptedFirmware`` is an endpoint with no bus at all, for tests that script the frames themselves: it is up
-until the test kills or stops it, and counts its boots and ends.
+until the test kills or stops it, and counts its boots and ends. ``ScriptedBus`` is the bus of such tests: it
+keeps what the host sends and hands out the frames a test queued or scripted.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import can
 
@@ -22,8 +23,52 @@ from twmr.fixedpoint.formats import FixedPointDesign
 from twmr.hil.firmware import ExitSummary
 from twmr.mirror.fwmodel import FirmwareModel
 from twmr.wire import protocol as proto_mod
+from twmr.wire.transport import Frame, FrameLog, Transport
 
 Tamper = Callable[[int, list[tuple[int, bytes]]], list[tuple[int, bytes]]]
+
+
+class ScriptedBus(Transport):
+    """A bus that records what the host sends and hands out ``queue``'s frames; ``script`` (time, id, data) is
+    released into the queue when simulated time reaches it. An empty receive waits its timeout, at most
+    ``wait_cap_s`` (None: the whole timeout)."""
+
+    def __init__(self, script: list[tuple[float, int, bytes]] | None = None, *, wait_cap_s: float | None = None,
+                 late_filters: bool = False, name: str = "scripted") -> None:  # fmt: skip
+        super().__init__(FrameLog(name))
+        self.script = sorted(script or [], key=lambda s: s[0])
+        self.wait_cap_s = wait_cap_s
+        self.late_filters = late_filters
+        self.queue: list[Frame] = []
+        self.sent: list[tuple[int, bytes]] = []
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        self.sent.append((arbitration_id, data))
+
+    def advance(self, t_s: float) -> None:
+        while self.script and self.script[0][0] <= t_s:
+            t, fid, data = self.script.pop(0)
+            self.queue.append(Frame(fid, data, t))
+
+    def recv(self, timeout_s: float) -> Frame | None:
+        assert timeout_s is not None, "a receive without a timeout would wait forever"
+        if self.queue:
+            return self.queue.pop(0)
+        wait = timeout_s if self.wait_cap_s is None else min(timeout_s, self.wait_cap_s)
+        if wait > 0:
+            time.sleep(wait)
+        return None
+
+    def receive_only(self, ids: Iterable[int]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def requests(self) -> list[int]:
+        """The mode requests of the HostCommands sent so far, in order."""
+        codec = proto_mod.protocol()
+        return [codec.decode_command(d).mode_request for f, d in self.sent if f == proto_mod.HOST_COMMAND_ID]
 
 
 class ScriptedFirmware:

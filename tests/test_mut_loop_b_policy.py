@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 
 import pytest
 
-from fakefw import ScriptedFirmware
+from fakefw import ScriptedBus, ScriptedFirmware
 from twmr.control.designfile import load_design, scenario_design
 from twmr.errors import HilError
 from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
@@ -25,7 +24,6 @@ from twmr.hil.loop import HEADING_REF_LSB_RAD, POSITION_REF_LSB_M, HilLoop, Poli
 from twmr.sim.plant import plant
 from twmr.sim.scenarios import scenario
 from twmr.wire import protocol as proto
-from twmr.wire.transport import Frame, FrameLog, Transport
 
 SCEN = "case1-tilt-position"
 TS = 0.005
@@ -40,34 +38,9 @@ def _fx_300hz() -> FixedPointDesign:
     return fixed_point_design(dataclasses.replace(scenario_design(load_design(), scenario(SCEN)), ts_s=1 / 300))
 
 
-class SentBus(Transport):
-    """A bus that keeps what the host sends and never has a frame to receive."""
-
-    def __init__(self) -> None:
-        super().__init__(FrameLog("sent"))
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        self.sent.append((arbitration_id, data))
-
-    def recv(self, timeout_s: float) -> Frame | None:
-        time.sleep(max(0.0, min(timeout_s, 0.01)))
-        return None
-
-    def receive_only(self, ids) -> None:  # type: ignore[no-untyped-def]
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def requests(self) -> list[int]:
-        """The mode requests of the HostCommands sent so far, in order."""
-        return [CODEC.decode_command(d).mode_request for f, d in self.sent if f == proto.HOST_COMMAND_ID]
-
-
-def _loop(*, fw: ScriptedFirmware | None = None, report: bool = True, policy: Policy | None = None,
-          scen: str = SCEN, fx: FixedPointDesign = FX, duration_s: float = 0.5) -> tuple[HilLoop, SentBus]:  # fmt: skip
-    bus = SentBus()
+def _loop(*, fw: ScriptedFirmware | None = None, report: bool = True, policy: Policy | None = None, scen: str = SCEN,
+          fx: FixedPointDesign = FX, duration_s: float = 0.5) -> tuple[HilLoop, ScriptedBus]:  # fmt: skip
+    bus = ScriptedBus(wait_cap_s=0.01, name="sent")
     hl = HilLoop(bus=bus, firmware=fw, fx=fx, pl=plant("table-5.1"), scen=scenario(scen),
                  duration_s=duration_s, timeout_s=0.3, policy=policy or Policy(),
                  report=FaultReport("spec", 0) if report else None)  # fmt: skip

@@ -12,13 +12,12 @@ import dataclasses
 import itertools
 import math
 import time
-from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from fakefw import ModelFirmware
+from fakefw import ModelFirmware, ScriptedBus
 from twmr.control.designfile import load_design
 from twmr.errors import HilError
 from twmr.fixedpoint.formats import FixedPointDesign, fixed_point_design
@@ -44,28 +43,6 @@ _channels = itertools.count()
 FX = fixed_point_design(scenario_design(load_design(), scenario(SCEN)))
 ODRIVE_DF = load_design(REPO / "design" / "odrive.toml")
 FX_ODRIVE = fixed_point_design(scenario_design(ODRIVE_DF, scenario(SCEN)))
-
-
-class ScriptedBus(Transport):
-    """A bus with frames queued for the host (``queue``) that records what the loop sends."""
-
-    def __init__(self, *, late_filters: bool = False) -> None:
-        super().__init__(FrameLog("scripted"))
-        self.late_filters = late_filters
-        self.queue: list[Frame] = []
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        self.sent.append((arbitration_id, data))
-
-    def recv(self, timeout_s: float) -> Frame | None:
-        return self.queue.pop(0) if self.queue else None
-
-    def receive_only(self, ids: Iterable[int]) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 class DeadFirmware:
@@ -99,7 +76,7 @@ class LiveFirmware(DeadFirmware):
 def _loop(bus: Transport | None = None, *, fw: object = None, fx: FixedPointDesign = FX, report: bool = True,
           scen: Scenario | None = None, **kw: object) -> HilLoop:  # fmt: skip
     kw.setdefault("duration_s", 0.1)
-    return HilLoop(bus=bus or ScriptedBus(), firmware=fw, fx=fx, pl=plant("table-5.1"),  # type: ignore[arg-type]
+    return HilLoop(bus=bus or ScriptedBus(wait_cap_s=0.0), firmware=fw, fx=fx, pl=plant("table-5.1"),  # type: ignore[arg-type]
                    scen=scen or scenario(SCEN), report=FaultReport("spec", 0) if report else None,
                    **kw)  # type: ignore[arg-type]  # fmt: skip
 
@@ -144,7 +121,7 @@ def test_the_references_go_out_in_their_raw_units_rounded_to_nearest() -> None:
 
 
 def test_the_first_host_command_carries_the_references_in_force_at_t_0() -> None:
-    bus = ScriptedBus()
+    bus = ScriptedBus(wait_cap_s=0.0)
     hl = _loop(bus, scen=_with_setpoints((0.0, 0.3, -0.2), (0.5, 1.0, 0.5)), report=False)
     hl.command(proto.ModeRequest.ENABLE)
     c = CODEC.decode_command(bus.sent[0][1])
@@ -160,7 +137,7 @@ def test_a_loop_built_without_a_mode_is_a_lockstep_loop_on_the_simulators_clock(
 
 
 def test_a_loop_built_without_a_timeout_waits_one_second_for_each_frame() -> None:
-    hl = HilLoop(bus=ScriptedBus(), firmware=None, fx=FX, pl=plant("table-5.1"), scen=scenario(SCEN),
+    hl = HilLoop(bus=ScriptedBus(wait_cap_s=0.0), firmware=None, fx=FX, pl=plant("table-5.1"), scen=scenario(SCEN),
                  duration_s=0.1)  # fmt: skip
     with pytest.raises(HilError) as exc:
         hl._missing(4, proto.TORQUE_COMMAND_ID, b"")
@@ -169,7 +146,7 @@ def test_a_loop_built_without_a_timeout_waits_one_second_for_each_frame() -> Non
 
 def test_a_loop_built_without_a_duration_runs_the_scenarios() -> None:
     scen = scenario(SCEN)
-    hl = HilLoop(bus=ScriptedBus(), firmware=None, fx=FX, pl=plant("table-5.1"), scen=scen)
+    hl = HilLoop(bus=ScriptedBus(wait_cap_s=0.0), firmware=None, fx=FX, pl=plant("table-5.1"), scen=scen)
     assert hl.n == round(scen.duration_s / TS) + 1 and hl.xs.shape == (hl.n, 6)
     assert _loop(duration_s=0.25).n == 51
 
@@ -181,10 +158,10 @@ def test_a_plain_loop_listens_to_torque_only_a_faulted_one_to_status_and_rejects
 
 
 def test_across_a_network_the_loop_listens_to_the_status_all_run_long_once() -> None:
-    late = ScriptedBus(late_filters=True)
+    late = ScriptedBus(wait_cap_s=0.0, late_filters=True)
     assert _loop(late, report=False).run_ids == (proto.TORQUE_COMMAND_ID, proto.FW_STATUS_ID)
     watch = (proto.TORQUE_COMMAND_ID, proto.FW_STATUS_ID, proto.FW_REJECTS_ID)
-    assert _loop(ScriptedBus(late_filters=True), report=True).run_ids == watch
+    assert _loop(ScriptedBus(wait_cap_s=0.0, late_filters=True), report=True).run_ids == watch
 
 
 def test_the_odrive_profile_listens_to_the_drives_commands_instead_of_torque_command() -> None:
@@ -229,7 +206,7 @@ def test_a_loop_told_the_firmware_keeps_its_own_clock_is_loose_and_its_oracle_re
 
 
 def test_the_first_host_command_and_sim_clock_carry_alive_counter_0() -> None:
-    bus = ScriptedBus()
+    bus = ScriptedBus(wait_cap_s=0.0)
     hl = _loop(bus, report=False)
     hl.command(proto.ModeRequest.ENABLE)
     hl.clock(0)
@@ -251,7 +228,7 @@ def test_a_loop_that_ran_no_step_reports_nothing_done() -> None:
 
 
 def test_the_frames_read_off_the_bus_are_counted_from_zero() -> None:
-    bus = ScriptedBus()
+    bus = ScriptedBus(wait_cap_s=0.0)
     hl = _loop(bus, report=False)
     bus.queue += [Frame(proto.FW_STATUS_ID, CODEC.encode_status(0, 0, 0, 0, 0, 0), 0.0)] * 2
     hl.listen((proto.FW_STATUS_ID,))
@@ -355,7 +332,7 @@ def test_false_accepts_are_all_counted_and_the_first_ten_kept_as_examples() -> N
 
 def _odrive_layer_loop(*, report: bool = True) -> HilLoop:
     spec = FaultSpec.parse("corrupt[encoder]=0.02", targets_for(ODRIVE_DF.bus))
-    layer = FaultLayer(ScriptedBus(), spec, clock=lambda: 0.0)
+    layer = FaultLayer(ScriptedBus(wait_cap_s=0.0), spec, clock=lambda: 0.0)
     return _loop(layer, fx=FX_ODRIVE, report=report)
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fakefw import ModelFirmware, ScriptedFirmware
+from fakefw import ModelFirmware, ScriptedBus, ScriptedFirmware
 from twmr.control.designfile import load_design
 from twmr.errors import HilError
 from twmr.fixedpoint.formats import fixed_point_design
@@ -53,37 +53,6 @@ def _fx():  # type: ignore[no-untyped-def]
 
 
 FX = _fx()
-
-
-class ScriptedBus(Transport):
-    """A bus that releases scripted frames (time, id, data) when simulated time reaches them."""
-
-    def __init__(self, script: list[tuple[float, int, bytes]] | None = None) -> None:
-        super().__init__(FrameLog("scripted"))
-        self.script = sorted(script or [], key=lambda s: s[0])
-        self.queue: list[Frame] = []
-        self.sent: list[tuple[int, bytes]] = []
-
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        self.sent.append((arbitration_id, data))
-
-    def advance(self, t_s: float) -> None:
-        while self.script and self.script[0][0] <= t_s:
-            t, fid, data = self.script.pop(0)
-            self.queue.append(Frame(fid, data, t))
-
-    def recv(self, timeout_s: float) -> Frame | None:
-        assert timeout_s is not None, "a receive without a timeout would wait forever"
-        if self.queue:
-            return self.queue.pop(0)
-        time.sleep(max(0.0, timeout_s))
-        return None
-
-    def receive_only(self, ids) -> None:  # type: ignore[no-untyped-def]
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def _loop(bus: Transport | None = None, fw: object = None, *, record: bool = False, report: bool = True,
