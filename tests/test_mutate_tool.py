@@ -133,3 +133,20 @@ def test_check_refuses_a_tests_file_that_is_not_there_before_staging_anything(mu
         mutate.main(["check", "twmr.wire.e2e.x_crc8__mutmut_1", "--tests", "tests/test_no_such_file.py"])
     assert exc.value.code == 2
     assert "--tests: no test file tests/test_no_such_file.py" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("content", "said"),
+    [(None, "--ids: [Errno 2]"), ("twmr.hil.loop.x_nothing__mutmut_1\n", "--ids: 1 ids the recorded run of hil.loop")],
+)
+def test_rerun_refuses_an_ids_file_it_cannot_read_or_ids_the_run_does_not_have(
+    mutate, capsys, tmp_path: Path, content: str | None, said: str
+) -> None:
+    """Refused before the stage is touched: a missing file, or an id of no recorded mutant (a typo, another
+    module's id) would otherwise re-run nothing or the wrong thing."""
+    ids = tmp_path / "ids.txt"
+    if content is not None:
+        ids.write_text(content)
+    with pytest.raises(SystemExit) as exc:
+        mutate.main(["rerun", "hil.loop", "--ids", str(ids)])
+    assert exc.value.code == 2 and said in capsys.readouterr().err
