@@ -10,6 +10,7 @@ import json
 import struct
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -228,11 +229,11 @@ def test_a_full_live_queue_drops_records_instead_of_blocking() -> None:
 
 
 async def _watch(
-    port: int, topics: set[str], want: int, done_at: list[float] | None = None
+    port: int, topics: set[str], want: int, on_done: Callable[[], object] | None = None
 ) -> tuple[dict[str, dict], dict[str, list[dict]]]:
     """A Foxglove WebSocket client offering only ``foxglove.sdk.v1`` (as PlotJuggler's Foxglove Bridge client
-    does): read the advertisement, subscribe to ``topics``, collect ``want`` messages. ``done_at`` gets the
-    monotonic time the last of them arrived (the close handshake after it may take seconds)."""
+    does): read the advertisement, subscribe to ``topics``, collect ``want`` messages. ``on_done`` is called as
+    the last of them arrives (the close handshake after it may take seconds: ask there whether the run goes on)."""
     import websockets
 
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL]) as ws:  # type: ignore[list-item]
@@ -253,13 +254,13 @@ async def _watch(
                 if isinstance(msg, bytes) and msg[0] == 0x01:  # MessageData: op, subscription id, log time, payload
                     sub_id, _log_ns = struct.unpack_from("<IQ", msg, 1)
                     got[by_sub[sub_id]].append(json.loads(msg[13:]))
-            if done_at is not None:
-                done_at.append(time.monotonic())
+            if on_done is not None:
+                on_done()
         return channels, got
 
 
 async def _watch_when_up(
-    port: int, topics: set[str], want: int, tries: int = 300, done_at: list[float] | None = None
+    port: int, topics: set[str], want: int, tries: int = 300, on_done: Callable[[], object] | None = None
 ) -> tuple[dict, dict]:
     """``_watch``, retried until the server answers: it starts with the run (and through a port forwarded into
     the guest, QEMU accepts the connection here and closes it while nothing listens there yet)."""
@@ -267,7 +268,7 @@ async def _watch_when_up(
 
     for _ in range(tries):
         try:
-            return await _watch(port, topics, want, done_at)
+            return await _watch(port, topics, want, on_done)
         except (OSError, EOFError, websockets.exceptions.InvalidHandshake, websockets.exceptions.ConnectionClosed):
             await asyncio.sleep(0.1)
     raise AssertionError(f"no live view on port {port}")

@@ -168,15 +168,17 @@ def test_a_host_client_watches_twmr_hil_live_running_in_the_guest() -> None:
         line = next(ln for ln in seen if "live view on" in ln)
         assert f"ws://127.0.0.1:{port} (forwarded to the guest's {vm.GUEST_NET_ADDR}:{port})" in line, line
         assert f"ds.url=ws%3A%2F%2F127.0.0.1%3A{port}" in line, line  # the link opens the host's end
-        channels, got = asyncio.run(_watch_when_up(port, {TOPIC_STATE, TOPIC_FRAMES}, 20))
-        still_running = proc.poll() is None
+        running: list[bool] = []  # asked as the messages arrive, not after the client's close handshake
+        channels, got = asyncio.run(
+            _watch_when_up(port, {TOPIC_STATE, TOPIC_FRAMES}, 20, on_done=lambda: running.append(proc.poll() is None))
+        )
         out, rest = proc.communicate(timeout=300)
         assert proc.returncode == 0, text + rest
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert still_running, "the messages must arrive while the run goes on"
+    assert running[:1] == [True], "the messages must arrive while the run goes on"
     assert channels[TOPIC_STATE]["schemaName"] == "twmr.PlantState"
     assert got[TOPIC_STATE] and {"t_s", "tilt_rad"} <= set(got[TOPIC_STATE][0])
     assert got[TOPIC_FRAMES] and {"id", "direction"} <= set(got[TOPIC_FRAMES][0])

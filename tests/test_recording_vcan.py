@@ -69,21 +69,20 @@ def _free_port() -> int:
 def test_a_websocket_client_watches_a_running_hil_run(mode: str) -> None:
     port = _free_port()
     out: dict[str, HilResult | BaseException] = {}
-    ended_at: list[float] = []
-    arrived_at: list[float] = []
+    running: list[bool] = []
 
     def run() -> None:
         try:
             out["res"] = run_hil("case1-rates", channel=VCAN_CHANNEL, mode=mode, duration_s=6.0, live_port=port)  # type: ignore[arg-type]
         except BaseException as exc:
             out["res"] = exc
-        finally:
-            ended_at.append(time.monotonic())
 
     th = threading.Thread(target=run)
     th.start()
     try:
-        channels, got = asyncio.run(_watch_when_up(port, {TOPIC_STATE, TOPIC_FRAMES}, 20, done_at=arrived_at))
+        channels, got = asyncio.run(
+            _watch_when_up(port, {TOPIC_STATE, TOPIC_FRAMES}, 20, on_done=lambda: running.append(th.is_alive()))
+        )
     finally:
         th.join(120)
     res = out["res"]
@@ -95,8 +94,8 @@ def test_a_websocket_client_watches_a_running_hil_run(mode: str) -> None:
         assert res.mismatches == 0
     else:
         assert isinstance(res, HilResult | SimulationDiverged), res
-    # Timed where the messages arrived, not after the client's close handshake (a CI run saw the run end first).
-    assert arrived_at[0] < ended_at[0], "the messages must arrive while the run goes on"
+    # Asked as the messages arrived, not after the client's close handshake (a CI run saw the run end first).
+    assert running[:1] == [True], "the messages must arrive while the run goes on"
     assert TOPIC_STATE in channels and channels[TOPIC_STATE]["schemaName"] == "twmr.PlantState"
     assert got[TOPIC_STATE] and {"t_s", "tilt_rad"} <= set(got[TOPIC_STATE][0])
 
